@@ -20,9 +20,11 @@ with the discretised Jacobian of the augmented system,
     [Phi  Gamma]            ( [A  B_d]      )
     [ 0     1  ]  =  expm(  [0   0 ] * dt   ),   A = df/dx,  B_d = df/dd,
 
-both from CasADi AD of ``MillModel.ode`` at the start of the sample (a first-order hold of
-the linearisation: exact for the linearised model, and cheap: one dense exponential of the
-(nx+1) matrix); the measurement Jacobian H = dh/d(x, d) also comes from CasADi AD of
+at the start of the sample (a first-order hold of the linearisation: exact for the
+linearised model, and cheap: one dense exponential of the (nx+1) matrix), A and B_d from the
+model's structured DAE Jacobian (``MillModel.dae_jacobian``) by the implicit-function theorem
+on the lifted aggregates, A = Jx - Jz Az^-1 Ax (the ODE's df/dx, without AD of the
+substituted ODE); the measurement Jacobian H = dh/d(x, d) comes from CasADi AD of
 ``MillModel.outputs``.  After each update the hold-ups are kept non-negative and the share
 inside [0, 1] (a projection; the MHE of :mod:`estimation.mhe` treats them as bounds).
 
@@ -191,26 +193,62 @@ class ExtendedKalmanFilter:
         self.water_ratio = (cfg.feed["water_tph"] / cfg.feed["rate_tph"]
                             if cfg.feed["rate_tph"] > 0 else 0.0)
         self._u4 = mill_inputs(model, self.component)
+        self._build_jacobians(model)
+
+    def _build_jacobians(self, model: MillModel):
+        """The two CasADi functions of (x, F, share, speed, water, hardness) the filter
+        evaluates: ``_dyn`` -> (Jx, Jz, Ax, Az, dxdot/dd, dalg/dd), the lifted DAE's
+        Jacobian (:meth:`MillModel.dae_jacobian`, structured, not AD of the n x n breakage
+        blocks) and its columns in the disturbances d = (share[, hardness]) at the
+        aggregates z(x, u, p); ``_meas`` -> (dy/dx, dy/dd, y), the measurements'.
+
+        The ODE's Jacobian follows from the implicit-function theorem on alg(x, z) = 0
+        (z - g_z(x, z, u, p), :meth:`_state_jacobians`): AD of the substituted ODE took
+        ~10-16 s to build and ~80 ms per evaluation on LKAB, this 2 s (the model's
+        dae_jacobian, which the MPC's predictor builds anyway) and ~5 ms."""
         xs = ca.SX.sym("x", self.nx)
+        zs = ca.SX.sym("z", model.layout.lifted.size)
         F, sh, n, w, hs = (ca.SX.sym(k) for k in ("F", "share", "speed", "water", "hardness"))
+        args = [xs, F, sh, n, w, hs]
         # the parameters at the hardness factor hs (E_top x hs): the model's own at hs = 1
         ph = with_hardness(self.p, self.hardness_index, hs)
         hfun = measurement_function(model, ph, extra=[hs])
         self._h = lambda x, u: hfun(x, u, self.hardness)
         u = self._u4(F, sh, n, w)
-        f = model.ode(xs, u, ph)
-        y = hfun(xs, u, hs)
         dist = ca.vertcat(sh, hs) if self.estimates_hardness else sh
-        self._jac4 = ca.Function("ekf_jac", [xs, F, sh, n, w, hs],
-                                 [ca.jacobian(f, xs), ca.jacobian(f, dist),
-                                  ca.jacobian(y, xs), ca.jacobian(y, dist), y])
+        xdot, alg = model.dae(xs, zs, u, ph)
+        jx, jz, ax, az = model.dae_jacobian(xs, zs, u, ph)
+        # partial derivatives at fixed z, then evaluated at z = g(x, u, p)
+        at_z = ca.Function("ekf_dae_jac", [zs, *args],
+                           [jx, jz, ax, az, ca.jacobian(xdot, dist), ca.jacobian(alg, dist)])
+        self._dyn = ca.Function("ekf_dyn", args,
+                                at_z(model.aggregates(xs, u, ph), *args))
+        y = hfun(xs, u, hs)
+        self._meas = ca.Function("ekf_meas", args,
+                                 [ca.jacobian(y, xs), ca.jacobian(y, dist), y])
 
     # ------------------------------------------------------------------
     def _u(self, feed_tph, share):
         return self._u4(feed_tph, share, self.speed, self.water_ratio)
 
+    def _args(self, x, feed_tph, share):
+        return (x, feed_tph, share, self.speed, self.water_ratio, self.hardness)
+
+    def _state_jacobians(self, x, feed_tph, share):
+        """(A, B_d) = (df/dx, df/dd) of the ODE xdot = f(x, u(d), p(d)) (1/h; t/h per unit
+        of d), from the lifted DAE xdot(x, z), alg(x, z) = 0 by the implicit-function
+        theorem: dz/d(x, d) = -Az^-1 (Ax, alg_d), so A = Jx - Jz Az^-1 Ax and
+        B_d = xdot_d - Jz Az^-1 alg_d (Az is nz x nz, 32 x 32 on LKAB)."""
+        jx, jz, ax, az, xd, ad = (np.array(v.full())
+                                  for v in self._dyn(*self._args(x, feed_tph, share)))
+        dz = np.linalg.solve(az, np.hstack([ax, ad]))
+        corr = jz @ dz
+        return jx - corr[:, :self.nx], xd - corr[:, self.nx:]
+
     def _jac(self, x, feed_tph, share):
-        return self._jac4(x, feed_tph, share, self.speed, self.water_ratio, self.hardness)
+        """(A, B_d, H_x, H_d, y) as CasADi DMs (:meth:`_state_jacobians`, ``_meas``)."""
+        A, Bd = self._state_jacobians(x, feed_tph, share)
+        return (ca.DM(A), ca.DM(Bd), *self._meas(*self._args(x, feed_tph, share)))
 
     @property
     def p_now(self) -> np.ndarray:
@@ -231,7 +269,7 @@ class ExtendedKalmanFilter:
     def predict(self, feed_tph: float, planned_share: float):
         """Propagate estimate and covariance over one sample at the applied inputs."""
         share = self._share(planned_share)
-        A, Bd, _, _, _ = (np.array(v.full()) for v in self._jac(self.x, feed_tph, share))
+        A, Bd = self._state_jacobians(self.x, feed_tph, share)
         n, nd = self.nx, self.P.shape[0] - self.nx
         aug = np.zeros((n + nd, n + nd))
         aug[:n, :n] = A
@@ -250,7 +288,9 @@ class ExtendedKalmanFilter:
             raise InputError(f"measurement must hold {len(MEASUREMENTS)} finite values "
                              f"{MEASUREMENTS}, got {y}")
         share = self._share(planned_share)
-        _, _, Hx, Hd, y_pred = (np.array(v.full()) for v in self._jac(self.x, feed_tph, share))
+        # the measurement's Jacobian only (the state's is the prediction's)
+        Hx, Hd, y_pred = (np.array(v.full())
+                          for v in self._meas(*self._args(self.x, feed_tph, share)))
         H = np.hstack([Hx, Hd.reshape(Hx.shape[0], -1)])
         y_pred = y_pred.ravel()
         innovation = y - y_pred
