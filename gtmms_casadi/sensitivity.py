@@ -96,6 +96,11 @@ OUTPUT_ALIASES = {
     "charge_density_t_per_m3": "charge_density_t_m3", "p80_mm": "p80_mm.blend",
 }
 
+#: The per-mill outputs of a circuit (``<name>.<mill>``) and the model output of each.
+MILL_OUTPUTS = {"power_kw": "mill_power_kw", "filling": "mill_filling",
+                "specific_energy_kwh_t": "mill_specific_energy_kwh_t",
+                "feed_tph": "mill_feed_tph", "holdup_t": "mill_holdup_t"}
+
 _PASSING = re.compile(r"^passing_percent\.([^@]+)@(.+)$")
 
 
@@ -234,6 +239,47 @@ class SensitivityEngine:
             names = comps + (["media"] if m.has_balls else [])
             for j, c in enumerate(names):
                 cat[f"volumetric_fraction.{c}"] = sum(phi[j, k] * vol[k] for k in range(L.K)) / total
+        cat.update(self._mill_outputs())
+        cat.update(self._stream_outputs())
+        return cat
+
+    def _mill_outputs(self) -> dict:
+        """Each mill of a circuit by its unit name (the primary mill's too):
+        ``power_kw.<mill>`` (net, kW), ``filling.<mill>`` (J, -), ``specific_energy_kwh_t.<mill>``
+        (kWh/t of the solids it is fed), ``feed_tph.<mill>`` (solids fed, t/h) and
+        ``holdup_t.<mill>`` (ore held, t; left out where a mill bears a component's name, which
+        ``holdup_t.<component>`` already means)."""
+        m, o = self.model, self._outputs
+        if "mill_power_kw" not in o:
+            return {}
+        comps = set(m.components)
+        cat = {}
+        for j, mill in enumerate(m.mill_names):
+            for head, key in MILL_OUTPUTS.items():
+                if head == "holdup_t" and mill in comps:
+                    continue
+                cat[f"{head}.{mill}"] = o[key][j]
+        return cat
+
+    def _stream_outputs(self) -> dict:
+        """``p80_mm.<stream>``: the P80 (mm) of the ore of each named stream of a circuit (the
+        transfer size is ``p80_mm.<transfer stream>``), the project's P80 interpolant on the
+        stream's passing at the sieves; ``rate_tph.<stream>``: its solids (t/h)."""
+        m, o = self.model, self._outputs
+        if not m.is_circuit or "stream_solids_tph" not in o:
+            return {}
+        C, taken = len(m.components), set(m.components) | {"blend"}
+        cat = {}
+        for k, name in enumerate(m.flowsheet.stream_names):
+            rows = o["stream_solids_tph"][k * C:(k + 1) * C, :]
+            retained = ca.sum1(rows).T
+            total = ca.sum1(retained)
+            cat[f"rate_tph.{name}"] = total
+            if name in taken:
+                continue
+            # 0/0 guard of an empty stream, as the model's own P80 outputs have
+            passing = m.sizes.passing_from_retained(retained + 1e-12 * ca.DM(m.feed_retained[0]))
+            cat[f"p80_mm.{name}"] = m.size_at_passing(passing, 0.8)
         return cat
 
     def output_names(self) -> list[str]:
@@ -434,6 +480,8 @@ class SensitivityEngine:
             if not name.startswith("p80_mm.") or passing.size == 0:
                 continue
             stream = name[len("p80_mm."):]
+            if stream not in streams:          # a circuit stream's P80 (no notes kept for it)
+                continue
             j = streams.index(stream)
             if float(np.sum(ss.product_tph(None if stream == "blend" else stream))) <= 1e-9:
                 notes.append(f"{name}: no product, the P80 and its derivatives are not defined")
@@ -476,9 +524,13 @@ def engine(model) -> SensitivityEngine:
 def default_outputs(model) -> list[str]:
     """Outputs when none are named: power, specific energy, filling, hold-ups, P80s."""
     comps = list(model.components)
+    # a circuit with several mills: each mill's power and filling too (the primary mill's are
+    # power_kw and filling already)
+    others = [n for n in model.mill_names[1:]] if model.is_circuit else []
     return (["power_kw", "specific_energy_kwh_t", "filling", "holdup_t"]
             + ([f"holdup_t.{c}" for c in comps] if len(comps) > 1 else [])
-            + [f"p80_mm.{c}" for c in comps] + (["p80_mm.blend"] if len(comps) > 1 else []))
+            + [f"p80_mm.{c}" for c in comps] + (["p80_mm.blend"] if len(comps) > 1 else [])
+            + [f"{q}.{n}" for n in others for q in ("power_kw", "filling")])
 
 
 def steady_state_sensitivities(ss, outputs=None, wrt=None) -> "Sensitivities":

@@ -1,0 +1,129 @@
+"""Estimation and analysis on a circuit with several mills (issue 22, item 4): the
+sensitivities over both mills' parameters and outputs, the sweep over a secondary mill's
+parameter and the feed rate, the reconciliation that treats every mill as a mill, and the
+fit of a SAG and a ball mill parameter at once (tests/test_circuit_estimation_fit.py)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gtmms_casadi.config import load_config
+from gtmms_casadi.errors import InputError
+from gtmms_casadi.mill import MillModel
+from gtmms_casadi.steady_state import SteadyStateSolver
+
+ROOT = Path(__file__).resolve().parents[1]
+SABC = ROOT / "examples" / "sabc_circuit.toml"
+RD = "flowsheet.units.ball_mill.rd_per_h.1"
+MILL_OUTPUTS = ["power_kw.sag", "power_kw.ball_mill", "filling.sag", "holdup_t.ball_mill",
+                "specific_energy_kwh_t.ball_mill", "p80_mm.blend", "p80_mm.transfer"]
+
+
+@pytest.fixture(scope="module")
+def sabc():
+    model = MillModel(load_config(SABC))
+    solver = SteadyStateSolver(model)
+    return model, solver, solver.solve()
+
+
+def test_sensitivities_name_each_mill_and_stream(sabc):
+    """Every mill's figures by its unit name, each stream's P80 and solids; before, only the
+    primary mill's (``power_kw.ball_mill``: unknown output)."""
+    model, _, ss = sabc
+    s = ss.sensitivities(outputs=MILL_OUTPUTS + ["rate_tph.underflow"], wrt=[RD])
+    assert s.outputs == MILL_OUTPUTS + ["rate_tph.underflow"]
+    report = ss.report()
+    assert s.output_values[0] == pytest.approx(report["mills"]["sag"]["power_kW"], rel=1e-9)
+    assert s.output_values[1] == pytest.approx(report["mills"]["ball_mill"]["power_kW"],
+                                               rel=1e-9)
+    assert s.output_values[3] == pytest.approx(report["mills"]["ball_mill"]["holdup_t"],
+                                               rel=1e-9)
+    assert s.output_values[6] == pytest.approx(report["streams"]["transfer"]["p80_mm"]["blend"],
+                                               rel=1e-6)
+    assert s.unit("power_kw.ball_mill", RD) == "kW/(1/h)"
+    # the ball mill's r/d* does not reach back to the SAG mill (no recycle between them)
+    assert s.value("power_kw.sag", RD) == 0.0
+    with pytest.raises(InputError, match=r"unknown output 'power_kw\.rod_mill'.*"
+                                         r"power_kw\.ball_mill"):
+        ss.sensitivities(outputs=["power_kw.rod_mill"], wrt=[RD])
+
+
+def test_default_sensitivity_outputs_hold_every_mill(sabc):
+    _, _, ss = sabc
+    s = ss.sensitivities(wrt=["feed_rate"])
+    assert {"power_kw", "filling", "power_kw.ball_mill", "filling.ball_mill"} <= set(s.outputs)
+
+
+def test_sensitivities_over_both_mills_match_finite_differences(sabc):
+    """One SAG parameter and one ball mill parameter against central differences of two
+    re-solved steady states of the whole circuit."""
+    model, solver, ss = sabc
+    wrt = ["breakage.efficiency", RD]
+    outputs = ["power_kw.sag", "power_kw.ball_mill", "filling.sag", "p80_mm.blend",
+               "holdup_t.ball_mill"]
+    s = ss.sensitivities(outputs=outputs, wrt=wrt)
+    for j, name in enumerate(wrt):
+        i = model.parameters.index(name)
+        h = 1e-4 * abs(ss.p[i])
+        ys = []
+        for sign in (1.0, -1.0):
+            p = ss.p.copy()
+            p[i] += sign * h
+            st = solver.solve(ss.u, p, guess=ss)
+            ys.append(st.sensitivities(outputs=outputs, wrt=["feed_rate"]).output_values)
+        fd = (ys[0] - ys[1]) / (2 * h)
+        for k, out in enumerate(outputs):
+            floor = 1e-2 * abs(s.output_values[k]) / abs(ss.p[i])
+            assert s.jacobian[k, j] == pytest.approx(fd[k], rel=1e-5, abs=1e-5 * floor), \
+                (out, name)
+    # the ball mill's power falls with its own breakage rate, the SAG's with nothing of it
+    assert s.value("power_kw.ball_mill", RD) < 0.0 and s.value("power_kw.sag", RD) == 0.0
+
+
+def test_sweep_over_the_ball_mill_and_the_feed_rate(tmp_path):
+    """A grid over a secondary mill's parameter and an input of the circuit, one model
+    (no rebuild): each scenario a steady state of the whole circuit with each mill's
+    columns."""
+    from gtmms_casadi.cli import main
+
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text('[sweep]\nname = "ball mill r/d* and feed"\nsampling = "grid"\n\n'
+                     '[job]\nkind = "steady"\n\n'
+                     f'[[vary]]\nkey = "{RD}"\nvalues = [40.0, 80.0]\n\n'
+                     '[[vary]]\nkey = "feed.rate_tph"\nvalues = [450.0, 500.0]\n')
+    out = tmp_path / "out.csv"
+    assert main(["sweep", str(SABC), str(sweep), "--out", str(out), "--workers", "1"]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert [r["status"] for r in rows] == ["ok"] * 4, [r["message"] for r in rows]
+    by = {(float(r[RD]), float(r["feed.rate_tph"])): r for r in rows}
+    assert set(by) == {(40.0, 450.0), (40.0, 500.0), (80.0, 450.0), (80.0, 500.0)}
+    for rd in (40.0, 80.0):          # more feed: more SAG and ball mill power
+        assert float(by[rd, 500.0]["power_sag_kw"]) > float(by[rd, 450.0]["power_sag_kw"])
+        assert float(by[rd, 500.0]["power_ball_mill_kw"]) > \
+            float(by[rd, 450.0]["power_ball_mill_kw"])
+    # a faster-breaking ball mill: less returned by the cyclones, a finer product (at 450 t/h
+    # the product's P80 is below the finest sieve, so it is compared at 500 t/h)
+    assert float(by[80.0, 500.0]["p80_blend_mm"]) < float(by[40.0, 500.0]["p80_blend_mm"])
+    for feed in (450.0, 500.0):
+        assert float(by[80.0, feed]["circulating_load"]) < \
+            float(by[40.0, feed]["circulating_load"])
+        assert float(by[80.0, feed]["power_sag_kw"]) == pytest.approx(
+            float(by[40.0, feed]["power_sag_kw"]), rel=1e-6)
+
+
+def test_sweep_refuses_an_unknown_key_of_a_mill_unit(tmp_path, capsys):
+    from gtmms_casadi.cli import main
+
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text('[sweep]\nsampling = "grid"\n\n[job]\nkind = "steady"\n\n'
+                     '[[vary]]\nkey = "flowsheet.units.ball_mill.rd_per_h.7"\n'
+                     'values = [40.0, 80.0]\n')
+    assert main(["sweep", str(SABC), str(sweep), "--out", str(tmp_path / "o.csv"),
+                 "--workers", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "flowsheet.units.ball_mill.rd_per_h.7" in err
+    assert "flowsheet.units.ball_mill.rd_per_h.1" in err
