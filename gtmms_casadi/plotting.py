@@ -120,57 +120,147 @@ def _feed_lines(ss) -> list[tuple[str, str, object]]:
 
 
 def plot_trends(sim, path):
-    """Trends of hold-up, power, feed and product P80 over time."""
+    """Trends of a simulation with their limits drawn, in a 3 x 2 figure: hold-up, net power
+    (installed power drawn), filling (the config's ``[limits] max_filling`` drawn), flows,
+    product P80 (``[limits] p80_max_mm`` and the finest sieve drawn) and solids fed to each
+    mill.  In a circuit with several mills every mill has its own line in the per-mill panels
+    (hold-up, power, filling, feed), in one colour per mill; for one mill the sixth panel is
+    its specific energy."""
+    fig = trends_figure(sim)
+    try:
+        fig.savefig(path, dpi=120)
+    finally:
+        plt.close(fig)
+    return path
+
+
+def trends_figure(sim):
+    """The figure of :func:`plot_trends`, not yet saved."""
+    fig, axes = plt.subplots(3, 2, figsize=(12, 10), sharex=True)
+    mills = _mill_trends(sim)
+    _holdup_panel(axes[0, 0], sim, mills)
+    _power_panel(axes[0, 1], sim, mills)
+    _filling_panel(axes[1, 0], sim, mills)
+    _flow_panel(axes[1, 1], sim)
+    _p80_panel(axes[2, 0], sim)
+    _mill_feed_panel(axes[2, 1], sim, mills)
+    for a in axes.ravel():
+        a.grid(True, alpha=0.3)
+    for a in axes[2]:
+        a.set_xlabel("Time [h]")
+    fig.suptitle(sim.model.config.name, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+#: One colour per mill in the per-mill panels (the components keep COLOURS).
+MILL_COLOURS = ["k", "tab:purple", "tab:olive", "tab:cyan", "tab:pink", "tab:gray"]
+
+
+def _mill_trends(sim) -> list[dict]:
+    """Per mill (the configuration's own first): name, colour, installed power (kW) and its
+    trends (power_kw, filling, holdup_t, feed_tph), read from the simulation's outputs."""
     m = sim.model
-    t = sim.t_h
-    fig, axes = plt.subplots(2, 2, figsize=(12, 7), sharex=True)
-    ax = axes[0, 0]
-    ax.plot(t, sim.holdup_t(), "k-", lw=2, label="total")
+    trends = sim.circuit_trends().get("mills", {}) if m.is_circuit else {}
+    if not trends:
+        return [{"name": m.mill_names[0] if m.is_circuit else "mill", "colour": "k",
+                 "installed_kw": m.config.mill.installed_power_kw, "power_kw": sim.power_kw,
+                 "filling": sim.filling, "holdup_t": sim.holdup_t(), "feed_tph": None}]
+    installed = [m.config.mill.installed_power_kw,
+                 *(getattr(u, "installed_power_kw", None) for u in m.mill_units)]
+    return [dict(tr, name=name, colour=MILL_COLOURS[k % len(MILL_COLOURS)],
+                 installed_kw=installed[k] if k < len(installed) else None)
+            for k, (name, tr) in enumerate(trends.items())]
+
+
+def _mill_label(mills, mill, what: str = "") -> str:
+    return f"{mill['name']}{what}" if len(mills) > 1 else (what.strip(" ()") or "mill")
+
+
+def _holdup_panel(ax, sim, mills):
+    m, t = sim.model, sim.t_h
+    for mill in mills:
+        ax.plot(t, mill["holdup_t"], "-", color=mill["colour"], lw=2,
+                label=_mill_label(mills, mill, " (total)"))
+    own = mills[0]["name"]
     for i, c in enumerate(m.components):
-        ax.plot(t, sim.holdup_t(c), color=COLOURS[i % len(COLOURS)], label=c)
+        ax.plot(t, sim.holdup_t(c), color=COLOURS[i % len(COLOURS)], lw=1,
+                label=f"{own}: {c}" if len(mills) > 1 else c)
     ax.set_ylabel("Mill hold-up [t]")
     ax.legend(fontsize=8)
-    mills = sim.circuit_trends().get("mills", {}) if m.is_circuit else {}
-    for k, (name, tr) in enumerate(list(mills.items())[1:]):
-        # a circuit's other mills (the configuration's own is the total above)
-        ax.plot(t, tr["holdup_t"], ":", color=COLOURS[(k + 3) % len(COLOURS)],
-                label=f"mill {name}")
-    if mills:
-        ax.legend(fontsize=8)
-    ax = axes[0, 1]
-    ax.plot(t, sim.power_kw, "k-", label=f"mill {m.mill_names[0]}" if mills else None)
-    ax.axhline(m.config.mill.installed_power_kw, color="r", ls="--", lw=1, label="installed")
-    for k, (name, tr) in enumerate(list(mills.items())[1:]):
-        ax.plot(t, tr["power_kw"], ":", color=COLOURS[(k + 3) % len(COLOURS)],
-                label=f"mill {name}")
+
+
+def _power_panel(ax, sim, mills):
+    t = sim.t_h
+    for mill in mills:
+        ax.plot(t, mill["power_kw"], "-", color=mill["colour"],
+                label=_mill_label(mills, mill, " net power"))
+        if mill["installed_kw"]:
+            ax.axhline(mill["installed_kw"], color=mill["colour"], ls="--", lw=1,
+                       label=_mill_label(mills, mill, " installed"))
     ax.set_ylabel("Net power [kW]")
     ax.legend(fontsize=8)
-    ax = axes[1, 0]
+
+
+def _filling_panel(ax, sim, mills):
+    t = sim.t_h
+    for mill in mills:
+        ax.plot(t, mill["filling"], "-", color=mill["colour"],
+                label=_mill_label(mills, mill, " filling"))
+    limit = sim.model.config.limits.get("max_filling")
+    if limit is not None:
+        ax.axhline(limit, color="r", ls="--", lw=1,
+                   label=f"limit {limit:g}" + (f" ({mills[0]['name']})" if len(mills) > 1 else ""))
+    ax.set_ylabel("Charge filling J [-]")
+    ax.legend(fontsize=8)
+
+
+def _flow_panel(ax, sim):
+    m, t = sim.model, sim.t_h
     ax.step(t, sim.feed_rate_tph, "k-", where="post", label="fresh feed")
     ax.plot(t, sim.product_tph(), "b-", label="product")
     if m.is_circuit:
-        # the recycle, read from the simulation's own stream outputs
+        # the recycles, read from the simulation's own stream outputs
         report = sim.circuit_trends()
         for k, name in enumerate(m.flowsheet.circulating):
             ax.plot(t, report["stream_solids_tph"][name], "--", color=COLOURS[(k + 2) % 5],
                     label=f"recycle: {name}")
     ax.set_ylabel("Flow [t/h]")
-    ax.set_xlabel("Time [h]")
     ax.legend(fontsize=8)
-    ax = axes[1, 1]
+
+
+def _p80_panel(ax, sim):
+    """Product P80 on a log axis; a P80 at the finest sieve means "at or below it" (the grid
+    does not resolve finer), so the band below the finest sieve is shaded, not a value."""
+    m, t = sim.model, sim.t_h
     for i, c in enumerate(m.components):
         ax.plot(t, sim.p80_mm(c), color=COLOURS[i % len(COLOURS)], label=c)
     if len(m.components) > 1:
         ax.plot(t, sim.p80_mm(), "k-", lw=2, label="blend")
+    finest = float(m.sizes.sieves[-1])
+    limit = m.config.limits.get("p80_max_mm")
+    if limit is not None:
+        ax.axhline(limit, color="r", ls="--", lw=1, label=f"limit {limit:g} mm")
     ax.set_yscale("log")
+    low = min(ax.get_ylim()[0], finest * 0.9)
+    ax.axhspan(low, finest, color="grey", alpha=0.15, lw=0,
+               label=f"at or below the finest sieve ({finest:.3g} mm)")
+    ax.set_ylim(bottom=low)
     _plain_log_ticks(ax.yaxis)
     ax.set_ylabel("Product P80 [mm]")
-    ax.set_xlabel("Time [h]")
     ax.legend(fontsize=8)
-    for a in axes.ravel():
-        a.grid(True, alpha=0.3)
-    fig.suptitle(m.config.name, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+
+
+def _mill_feed_panel(ax, sim, mills):
+    """Solids fed to each mill (fresh feed plus recycles) in a circuit; for one mill, whose
+    feed is the fresh feed of the flow panel, its specific energy (kWh/t, model output)."""
+    t = sim.t_h
+    if mills[0]["feed_tph"] is None:
+        ax.plot(t, sim.outputs["specific_energy_kwh_t"], "k-", label="net specific energy")
+        ax.set_ylabel("Specific energy [kWh/t]")
+    else:
+        for mill in mills:
+            ax.plot(t, mill["feed_tph"], "-", color=mill["colour"],
+                    label=_mill_label(mills, mill, " fed"))
+        ax.set_ylabel("Solids fed to the mill [t/h]")
+    ax.legend(fontsize=8)
