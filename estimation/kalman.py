@@ -131,6 +131,10 @@ class ExtendedKalmanFilter:
     disturbance_noise: random-walk intensity of the share (fraction per sqrt(h)).
     x_scale: typical magnitude of each state (default: x0, floored).
     p0_rel, p0_d: initial standard deviations (fraction of x_scale; share).
+    simulator: a :class:`Simulator` of ``model`` to predict with (e.g. the closed loop's
+        plant simulator when the filter's model is the plant's: one integrator build, ~2 s
+        on LKAB, instead of two); default one of its own with ``integrator_options`` over
+        abstol = reltol = 1e-7.
     hardness_noise: random-walk intensity of the ore's hardness factor (1/sqrt(h)); > 0
         appends the factor h on E_top (kWh/t) of the ``hardness_index`` parameters
         (default every component's, :func:`estimation.inputs.hardness_parameter_index`) to
@@ -145,7 +149,7 @@ class ExtendedKalmanFilter:
                  state_noise_rel: float = 0.05, disturbance_noise: float = 0.1,
                  x_scale=None, p0_rel: float = 0.1, p0_d: float = 0.1,
                  integrator_options: dict | None = None, hardness_noise: float = 0.0,
-                 hardness_index=None, p0_h: float = 0.03):
+                 hardness_index=None, p0_h: float = 0.03, simulator: Simulator | None = None):
         self.model = model
         L = model.layout
         self.nx = L.state.size
@@ -184,9 +188,16 @@ class ExtendedKalmanFilter:
         self.Q = np.diag(np.concatenate([(state_noise_rel * scale) ** 2,
                                          q_extra])) * self.sample_h
         self.P = np.diag(np.concatenate([(p0_rel * scale) ** 2, p_extra]))
-        opts = {"abstol": 1e-7, "reltol": 1e-7}
-        opts.update(integrator_options or {})
-        self.simulator = Simulator(model, opts)
+        if simulator is not None:
+            if simulator.model is not model or integrator_options is not None:
+                raise InputError("simulator: must be a Simulator of the filter's own model, "
+                                 "and integrator_options are then its own (give one or the "
+                                 "other)")
+            self.simulator = simulator
+        else:
+            opts = {"abstol": 1e-7, "reltol": 1e-7}
+            opts.update(integrator_options or {})
+            self.simulator = Simulator(model, opts)
         cfg = model.config
         #: speed and feed water ratio in force (set by a controller that moves them)
         self.speed = cfg.mill.speed_fraction

@@ -65,3 +65,20 @@ def test_ekf_update_uses_the_measurement_jacobian_only(setup, monkeypatch):
     monkeypatch.setattr(ekf, "_state_jacobians", boom)
     innovation, _ = ekf.update(y, 40.0, 0.15)
     assert np.max(np.abs(innovation)) < 1e-6
+
+
+def test_ekf_shares_a_given_simulator_of_its_model(setup):
+    from gtmms_casadi.errors import InputError
+    from gtmms_casadi.simulation import Simulator
+
+    m, ss = setup
+    sim = Simulator(m, {"abstol": 1e-7, "reltol": 1e-7})
+    ekf = ExtendedKalmanFilter(m, ss.x, 0.0, DT, component="hard", simulator=sim)
+    assert ekf.simulator is sim
+    with pytest.raises(InputError, match="simulator"):
+        ExtendedKalmanFilter(m, ss.x, 0.0, DT, component="hard", simulator=sim,
+                             integrator_options={"abstol": 1e-8})
+    other = MillModel(parse_config(small_mill()))
+    with pytest.raises(InputError, match="simulator"):
+        ExtendedKalmanFilter(m, ss.x, 0.0, DT, component="hard",
+                             simulator=Simulator(other))
