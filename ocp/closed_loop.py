@@ -159,6 +159,8 @@ class ClosedLoop:
         # replaced by the installed power)
         self.max_power = (cfg.mill.installed_power_kw if sc.max_power_kw is None
                           else sc.max_power_kw)
+        #: a circuit with several mills: each mill's limits (its own first)
+        self.mill_limits = mill_limits_of(plant, sc, self.max_power)
         self.sim = Simulator(plant, {"abstol": 1e-7, "reltol": 1e-7})
         self.ss_solver = SteadyStateSolver(plant)
         with interruptible("the initial steady state"):
@@ -183,10 +185,14 @@ class ClosedLoop:
     def truth(self, x, feed, share, speed=None, water=None, p=None) -> dict:
         o = self.plant.evaluate_outputs(x, self._u(feed, share, speed=speed, water=water),
                                         self.p if p is None else p)
-        return {"filling": float(o["filling"]), "power_kw": float(o["power_kw"]),
-                "weight_t": float(np.sum(o["holdup_t"])),
-                "p80_mm": float(np.atleast_1d(o["p80_mm"])[-1]),
-                "product_tph": float(np.sum(o["product_tph"]))}
+        out = {"filling": float(o["filling"]), "power_kw": float(o["power_kw"]),
+               "weight_t": float(np.sum(o["holdup_t"])),
+               "p80_mm": float(np.atleast_1d(o["p80_mm"])[-1]),
+               "product_tph": float(np.sum(o["product_tph"]))}
+        for j, mill in enumerate(self.mill_limits):      # each mill of a circuit
+            out[f"filling_{mill}"] = float(np.atleast_1d(o["mill_filling"])[j])
+            out[f"power_{mill}_kw"] = float(np.atleast_1d(o["mill_power_kw"])[j])
+        return out
 
     # ------------------------------------------------------------ PI tuning
     def pi_gains(self) -> tuple[float, float]:
@@ -383,7 +389,7 @@ class ClosedLoop:
             canonical_objective(sc.objective))
         metrics = compute_metrics(tr, self.dt_h, sc.max_filling, self.max_power, sc.p80_max_mm,
                                   (tracked, sc.setpoint) if tracked and controller == "mpc"
-                                  else None)
+                                  else None, mill_limit_rows(self.mill_limits))
         metrics["solver_failures"] = len(log.failures)
         metrics["soft_constraint_samples"] = int(np.sum(tr["soft_violation"]))
         metrics.update(step_counts(log.steps))
@@ -402,7 +408,7 @@ class ClosedLoop:
         feed = self.feed0
         planned = sc.share_start                    # the share the feeder is set to
         speed, water = self.speed, self.water_ratio     # moved by the MPC if it manipulates them
-        tr = {k: [] for k in TREND_KEYS}
+        tr = {k: [] for k in (*TREND_KEYS, *mill_trend_keys(self.mill_limits))}
         log = _RunLog()
         t = 0.0
         with _progress_bar(n, name, self.progress is True) as bar:
@@ -418,6 +424,8 @@ class ClosedLoop:
                         est.set_inputs(speed=speed, water=water)
                     self._estimate(est, k, t, y_meas, feed, planned, log)
                 _record(tr, t, feed, true_share, lower, truth, y_meas, est, planned)
+                for key in mill_trend_keys(self.mill_limits):
+                    tr[key].append(truth[key])
                 tr["hardness"].append(self.sc.hardness_at(t))
                 tr["hardness_hat"].append(float(getattr(est, "hardness", np.nan))
                                           if est is not None else np.nan)
@@ -509,7 +517,10 @@ class ClosedLoop:
         sc, cm = self.sc, mpc.model
         feed, planned, speed, water = applied
         u = self._u(feed, float(np.clip(planned + est.d, 0.0, 1.0)), cm, speed, water)
-        o = cm.evaluate_outputs(est.x, u, mpc.p)
+        # the model's outputs at the estimate (its hardness too, when the filter has one)
+        p = with_hardness(mpc_p(cm), getattr(est, "hardness_index", self.hardness_index),
+                          getattr(est, "hardness", 1.0))
+        o = cm.evaluate_outputs(est.x, u, p)
         w_model = float(np.sum(o["holdup_t"]))
         p80_model = float(np.atleast_1d(o["p80_mm"])[-1])
         product = np.asarray(o["passing"])[len(cm.components), :]
@@ -701,11 +712,55 @@ def _progress_bar(samples: int, name: str, enabled: bool):
                 disable=not enabled, mininterval=0.5, leave=True, dynamic_ncols=True)
 
 
+def mill_limits_of(plant: MillModel, sc: Scenario, own_max_power_kw: float) -> dict:
+    """mill -> {"max_filling", "max_power_kw", "held_by_mpc"} of a circuit with several
+    mills (the configuration's own first: the scenario's ``max_filling`` and power limit;
+    each other mill: its ``mill_limits`` entry, the power limit defaulting to its installed
+    power, no filling limit unless given); {} for one mill.  A power limit above a mill's
+    installed power is refused (InputError naming the key).  The MPC holds the own mill's
+    limits and the product's P80; the other mills' are monitored (trends, metrics): its
+    prediction carries the configuration's own mill's outputs only (docs/mpc.md)."""
+    if not plant.mill_units:
+        return {}
+    names = plant.mill_names
+    out = {names[0]: {"max_filling": sc.max_filling, "max_power_kw": own_max_power_kw,
+                      "held_by_mpc": True}}
+    for m in plant.mill_units:
+        lim = dict(sc.mill_limits.get(m.name, {}))
+        p_max = lim.get("max_power_kw", m.installed_power_kw)
+        if p_max > m.installed_power_kw:
+            raise InputError(f"scenario.mill_limits.{m.name}.max_power_kw: {p_max:g} kW is "
+                             f"above the installed power of mill {m.name!r}, "
+                             f"{m.installed_power_kw:g} kW")
+        out[m.name] = {"max_filling": lim.get("max_filling"), "max_power_kw": float(p_max),
+                       "held_by_mpc": False}
+    return out
+
+
+def mill_trend_keys(mill_limits: dict) -> tuple:
+    """The trend keys of each mill's filling and net power (``filling_<mill>``,
+    ``power_<mill>_kw``, as the sweep's columns)."""
+    return tuple(k for m in mill_limits for k in (f"filling_{m}", f"power_{m}_kw"))
+
+
+def mill_limit_rows(mill_limits: dict) -> list:
+    """(trend key, limit) of every mill's filling and power limit given."""
+    rows = []
+    for m, lim in mill_limits.items():
+        if lim["max_filling"] is not None:
+            rows.append((f"filling_{m}", float(lim["max_filling"])))
+        rows.append((f"power_{m}_kw", float(lim["max_power_kw"])))
+    return rows
+
+
 def compute_metrics(tr: dict, dt_h: float, max_filling: float, max_power_kw: float,
-                    p80_max_mm: float, tracking: tuple | None = None) -> dict:
+                    p80_max_mm: float, tracking: tuple | None = None,
+                    mill_rows: list | None = None) -> dict:
     """The study's metrics from trends at the samples (see the module docstring);
     ``tracking``: (trend key, set-point) of a tracking objective, whose RMS and mean error
-    after the first sample are reported."""
+    after the first sample are reported; ``mill_rows``: (trend key, limit) of each mill of a
+    circuit (:func:`mill_limit_rows`), counted in the violation time and reported in
+    ``max_violation`` under the trend key."""
     F = np.asarray(tr["feed_tph"])
     fill = np.asarray(tr["filling"])
     power = np.asarray(tr["power_kw"])
@@ -715,13 +770,18 @@ def compute_metrics(tr: dict, dt_h: float, max_filling: float, max_power_kw: flo
     v_p80 = np.maximum(p80 - p80_max_mm, 0.0)
     violated = ((v_fill > 1e-4 * max_filling) | (v_power > 1e-4 * max_power_kw)
                 | (v_p80 > 1e-4 * p80_max_mm))
+    v_mills = {}
+    for key, limit in mill_rows or ():
+        v = np.maximum(np.asarray(tr[key]) - limit, 0.0)
+        v_mills[key] = float(v.max())
+        violated = violated | (v > 1e-4 * limit)
     violation_h = float(np.sum(violated[1:]) * dt_h)
     out = {
         "mean_throughput_tph": float(np.mean(F[:-1])) if F.size > 1 else float(F.mean()),
         "violation_time_h": violation_h,
         "meets_limits": violation_h == 0.0,
         "max_violation": {"filling": float(v_fill.max()), "power_kw": float(v_power.max()),
-                          "p80_mm": float(v_p80.max())},
+                          "p80_mm": float(v_p80.max()), **v_mills},
         "p80_rms_deviation_mm": float(np.sqrt(np.mean((p80 - p80_max_mm) ** 2))),
         "feed_movement_tph": float(np.sum(np.abs(np.diff(F)))),
         "mean_power_kw": float(np.mean(power[1:])) if power.size > 1 else float(power.mean()),
@@ -792,6 +852,7 @@ def run_study(plant: MillModel, scenario: Scenario, *,
         "estimator_time_s": _time_stats(runs[mpc_name].estimator_times_s)
         if mpc_name else {"median": None, "max": None, "n": 0},
         "mpc": mpc_desc,
+        "mill_limits": loop.mill_limits,
         "pi": next((r.tuning for r in runs.values() if r.controller == "PI"), None),
         "pi_meeting_limits": next((r.tuning for r in runs.values()
                                    if r.controller == "PI meeting limits"), None),

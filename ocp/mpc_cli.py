@@ -108,6 +108,7 @@ def _print_summary(study: dict, sc, name: str, plot) -> None:
               f"{opts.get('hessian')}" + (", real-time iteration" if opts.get("rti") else "")
               + f"; deadline {'none' if limit is None else f'{limit:g} s'}, unconverged "
               f"steps {'applied' if opts.get('accept_unconverged') else 'held'}")
+    _print_mills(study)
     search = study.get("pi_search")
     if search and search["backoff_filling"] is not None:
         print(f"  PI meeting limits: weight set-point at filling "
@@ -117,6 +118,23 @@ def _print_summary(study: dict, sc, name: str, plot) -> None:
         print("  PI meeting limits: none - even the largest back-off tried violates a limit")
     if plot:
         print(f"  plot: {plot}")
+
+
+def _print_mills(study: dict) -> None:
+    """A circuit with several mills: per controller, each mill's largest filling and power
+    against its limits (held by the MPC, or monitored)."""
+    mills = study.get("mill_limits") or {}
+    for name, tr in study["trends"].items() if mills else ():
+        parts = []
+        for mill, lim in mills.items():
+            how = "" if lim["held_by_mpc"] else ", monitored"
+            fill = max(tr[f"filling_{mill}"])
+            f_lim = ("" if lim["max_filling"] is None else
+                     f" (limit {lim['max_filling']:g})")
+            parts.append(f"{mill} filling max {fill:.3f}{f_lim}, power max "
+                         f"{max(tr[f'power_{mill}_kw']):.0f} kW (limit "
+                         f"{lim['max_power_kw']:.0f}{how})")
+        print(f"  {name} mills: " + "; ".join(parts))
 
 
 def cmd_mpc(args) -> int:

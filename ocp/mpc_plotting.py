@@ -8,7 +8,9 @@ import numpy as np
 def plot_closed_loop(study: dict, path: str, title: str | None = None):
     """Feed rate, filling, power, product P80, ore share and the disturbance estimate over
     time, per controller, with the limits dashed and a tracking objective's set-point
-    dotted; with speed or water manipulated, a row more for them; saved to ``path``.  On the
+    dotted; with speed or water manipulated, a row more for them; on a circuit with several
+    mills (``study["mill_limits"]``), a row more with each mill's filling and power and
+    their limits; saved to ``path``.  On the
     feed trend, the MPC steps that were held (red crosses) and those applied unconverged
     (open circles) are marked at the move they gave (``study["steps"]``)."""
     import matplotlib
@@ -19,7 +21,8 @@ def plot_closed_loop(study: dict, path: str, title: str | None = None):
     sc = study["scenario"]
     trends = study["trends"]
     moved = [k for k in ("speed", "water") if k in (sc.get("manipulated") or [])]
-    rows = 4 if moved else 3
+    mills = study.get("mill_limits") or {}
+    rows = 3 + bool(moved) + bool(mills)
     fig, axes = plt.subplots(rows, 2, figsize=(11, 3 * rows), sharex=True)
     ax = axes.ravel()
     colours = {"MPC+EKF": "tab:blue", "MPC+MHE": "tab:purple", "PI": "tab:orange",
@@ -67,6 +70,12 @@ def plot_closed_loop(study: dict, path: str, title: str | None = None):
     labels = ["fresh feed (t/h)", "charge filling J (-)", "net power (kW)",
               "product P80 (mm)", "hard-ore share of the feed (%)", "mill weight, solids (t)",
               "mill speed (% of critical)", "feed water (t per t ore)"]
+    labels = labels[:6] + (labels[6:] if moved else [])
+    if mills:
+        own = next(iter(mills))
+        labels[1:3] = [f"charge filling J, {own} (-)", f"net power, {own} (kW)"]
+        _plot_mills(ax[-2], ax[-1], trends, mills, colours)
+        labels += ["charge filling per mill (-)", "net power per mill (kW)"]
     for a, lab in zip(ax, labels):
         a.set_ylabel(lab)
         a.grid(alpha=0.3)
@@ -79,6 +88,28 @@ def plot_closed_loop(study: dict, path: str, title: str | None = None):
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _plot_mills(ax_fill, ax_power, trends: dict, mills: dict, colours: dict):
+    """Each mill's filling and net power (a line style per mill, a colour per controller)
+    with its limits dashed (``study["mill_limits"]``: the ones the MPC holds, and those it
+    only monitors, marked so in the legend)."""
+    styles = ["-", "--", "-.", ":"]
+    for i, (mill, lim) in enumerate(mills.items()):
+        ls = styles[i % len(styles)]
+        for name, tr in trends.items():
+            t = np.asarray(tr["t_h"])
+            c = colours.get(name)
+            if f"filling_{mill}" in tr:
+                ax_fill.plot(t, tr[f"filling_{mill}"], ls, color=c, label=f"{mill}, {name}")
+                ax_power.plot(t, tr[f"power_{mill}_kw"], ls, color=c, label=f"{mill}, {name}")
+        how = "" if lim.get("held_by_mpc") else " (monitored)"
+        grey = str(0.15 + 0.25 * (i % 3))
+        if lim.get("max_filling") is not None:
+            ax_fill.axhline(lim["max_filling"], color=grey, ls="--", lw=1,
+                            label=f"{mill} limit{how}")
+        ax_power.axhline(lim["max_power_kw"], color=grey, ls="--", lw=1,
+                         label=f"{mill} limit{how}")
 
 
 def _mark_steps(ax, steps: list, t, feed, name: str):

@@ -120,6 +120,11 @@ class Scenario:
                                           # (1/sqrt(h)); 0: the EKF does not estimate it
     ekf_state_noise: float = 0.05         # EKF process noise of each hold-up (fraction of its
                                           # scale per sqrt(h))
+    # a circuit with several mills: the limits of its other mills, by name, e.g.
+    # { ball_mill = { max_power_kw = 5000.0 } } (max_filling, fraction of the mill volume;
+    # max_power_kw, kW, default the installed power); the configuration's own mill takes
+    # max_filling and max_power_kw
+    mill_limits: dict = field(default_factory=dict)
 
     def __post_init__(self):
         validate_scenario(self)
@@ -325,6 +330,13 @@ SCHEMA = {
     "backoff_sigmas": _n("standard deviations", 0.0),
     "ekf_hardness_noise": _n("1/sqrt(h)", 0.0),
     "ekf_state_noise": _n("fraction of the hold-up per sqrt(h)", 0.0),
+    "mill_limits": Key("table"),
+}
+
+#: What ``mill_limits`` may give per mill: its unit and range.
+MILL_LIMIT_KEYS = {
+    "max_filling": _n("fraction of the mill volume", 0.0, MAX_FILLING, open_low=True),
+    "max_power_kw": _n("kW", 0.0, open_low=True),
 }
 
 
@@ -426,6 +438,7 @@ def _check_tables(v: dict, name) -> None:
             raise _bad(f"{name('sigmas')}.{k}", f"must be {_range_text(key)} (the "
                                                  f"measurement's standard deviation), got "
                                                  f"{_describe(s)}")
+    _check_mill_limits(v["mill_limits"], name)
     for k, w in v["move_weights"].items():
         if k not in MV_NAMES:
             raise _bad(f"{name('move_weights')}.{k}", f"unknown manipulated variable; they "
@@ -433,6 +446,28 @@ def _check_tables(v: dict, name) -> None:
         if not _is_number(w) or not math.isfinite(float(w)) or float(w) < 0:
             raise _bad(f"{name('move_weights')}.{k}", f"must be a number >= 0, got "
                                                        f"{_describe(w)}")
+
+
+def _check_mill_limits(limits: dict, name) -> None:
+    """``mill_limits``: a table of mills, each a table of :data:`MILL_LIMIT_KEYS` in their
+    ranges (the mill names are checked against the plant, :func:`check_against_plant`)."""
+    for mill, lim in limits.items():
+        where = f"{name('mill_limits')}.{mill}"
+        if not isinstance(lim, dict) or not lim:
+            raise _bad(where, f"must be a table of limits of mill {mill!r} (e.g. "
+                              f"{{ max_power_kw = 5000.0 }}; keys {list(MILL_LIMIT_KEYS)}), "
+                              f"got {_describe(lim)}")
+        for key, value in lim.items():
+            k = MILL_LIMIT_KEYS.get(key)
+            if k is None:
+                raise _bad(f"{where}.{key}", f"unknown limit; a mill's limits are "
+                                             f"{list(MILL_LIMIT_KEYS)}")
+            ok = _is_number(value) and math.isfinite(float(value))
+            v = float(value) if ok else math.nan
+            if not ok or (v <= k.low if k.open_low else v < k.low) or (
+                    k.high is not None and v > k.high):
+                raise _bad(f"{where}.{key}", f"must be {_range_text(k)}, got "
+                                             f"{_describe(value)}")
 
 
 def _check_lists(v: dict, name) -> None:
@@ -768,6 +803,49 @@ def check_against_plant(sc: Scenario, config, names: dict | None = None) -> None
                                                                f"{config.source}; they are "
                                                                f"{comps}")
     _check_plant_controls(sc, config, name)
+    check_mill_limits_against_plant(sc.mill_limits, config, name)
+
+
+#: The flowsheet unit kinds that are mills (their power and filling are limits of a study).
+MILL_KINDS = ("gtmms_mill", "ball_mill_perfect_mixing")
+
+
+def circuit_mills(config) -> list[str]:
+    """The mills of a circuit config, its own first (the model's ``mill_names`` order), or
+    [] for a mill alone / a circuit with one mill."""
+    fs = getattr(config, "flowsheet", None)
+    if fs is None:
+        return []
+    mills = [n for n, u in fs.units.items() if u.kind in MILL_KINDS]
+    own = [n for n in mills if fs.units[n].kind == "gtmms_mill" and not fs.units[n].parameters]
+    others = [n for n in mills if n not in own[:1]]
+    return (own[:1] + others) if len(mills) > 1 else []
+
+
+def check_mill_limits_against_plant(limits: dict, config, name) -> None:
+    """``mill_limits`` names the circuit's other mills (not the configuration's own, whose
+    limits are ``max_filling`` and ``max_power_kw``), each power limit at most that mill's
+    installed power where the config gives it."""
+    if not limits:
+        return
+    mills = circuit_mills(config)
+    if not mills:
+        raise _bad(name("mill_limits"), f"{config.source} is not a circuit with several "
+                                        f"mills; its limits are {name('max_filling')} and "
+                                        f"{name('max_power_kw')}")
+    for mill, lim in limits.items():
+        where = f"{name('mill_limits')}.{mill}"
+        if mill == mills[0]:
+            raise _bad(where, f"{mill!r} is the configuration's own mill: its limits are "
+                              f"{name('max_filling')} and {name('max_power_kw')}")
+        if mill not in mills:
+            raise _bad(where, f"{mill!r} is not a mill of {config.source}; its other mills "
+                              f"are {mills[1:]}")
+        installed = config.flowsheet.units[mill].parameters.get("installed_power_kw")
+        p = lim.get("max_power_kw")
+        if p is not None and installed is not None and p > installed:
+            raise _bad(f"{where}.max_power_kw", f"{p:g} kW is above the installed power of "
+                                                f"mill {mill!r}, {installed:g} kW")
 
 
 def _check_plant_controls(sc: Scenario, config, name) -> None:

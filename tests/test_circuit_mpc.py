@@ -1,0 +1,111 @@
+"""``gtmms mpc`` on a circuit with several mills (issue 22 item 4): the SABC circuit of
+examples/sabc_circuit.toml, the MPC moving the fresh feed; each mill's filling and power
+recorded (trends ``filling_<mill>``, ``power_<mill>_kw``), held to its limits (the own mill's
+by the MPC, the other mills' monitored and counted), drawn in the plot; ``mill_limits`` in a
+scenario file validated like every scenario key (exit 2 naming the key, before a build)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from gtmms_casadi.config import load_config
+from gtmms_casadi.errors import ConfigError
+from ocp.scenario import resolve_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+SABC = ROOT / "examples" / "sabc_circuit.toml"
+LKAB = ROOT / "examples" / "lkab_ka2.toml"
+SCENARIO = ROOT / "examples" / "scenarios" / "sabc_feed.toml"
+
+
+@pytest.fixture(scope="module")
+def sabc():
+    return load_config(SABC)
+
+
+def _file(tmp_path, body: str) -> str:
+    head = 'max_filling = 0.44\np80_max_mm = 0.065\nfeed_max_tph = 700.0\n'
+    path = tmp_path / "sc.toml"
+    path.write_text(head + body, encoding="utf-8")
+    return str(path)
+
+
+@pytest.mark.parametrize("body, match", [
+    ("mill_limits = { ball_mil = { max_power_kw = 3000.0 } }",
+     r"scenario\.mill_limits\.ball_mil: 'ball_mil' is not a mill of .*\['ball_mill'\]"),
+    ("mill_limits = { sag = { max_power_kw = 3000.0 } }",
+     r"scenario\.mill_limits\.sag: 'sag' is the configuration's own mill: its limits are "
+     r"scenario\.max_filling and scenario\.max_power_kw"),
+    ("mill_limits = { ball_mill = { max_power_kw = 9000.0 } }",
+     r"scenario\.mill_limits\.ball_mill\.max_power_kw: 9000 kW is above the installed "
+     r"power of mill 'ball_mill', 5500 kW"),
+    ("mill_limits = { ball_mill = { max_power_kw = -1.0 } }",
+     r"scenario\.mill_limits\.ball_mill\.max_power_kw: must be > 0 kW, got -1\.0"),
+    ('mill_limits = { ball_mill = { max_power_kw = "3000" } }',
+     r"scenario\.mill_limits\.ball_mill\.max_power_kw: must be > 0 kW, got '3000'"),
+    ("mill_limits = { ball_mill = { max_filling = 0.9 } }",
+     r"scenario\.mill_limits\.ball_mill\.max_filling: must be in \(0, 0\.6\]"),
+    ("mill_limits = { ball_mill = { power = 3000.0 } }",
+     r"scenario\.mill_limits\.ball_mill\.power: unknown limit; a mill's limits are "
+     r"\['max_filling', 'max_power_kw'\]"),
+    ("mill_limits = { ball_mill = 3000.0 }",
+     r"scenario\.mill_limits\.ball_mill: must be a table of limits"),
+    ("mill_limits = 3000.0", r"scenario\.mill_limits: must be a table"),
+])
+def test_mill_limits_are_validated_naming_the_key(tmp_path, sabc, body, match):
+    with pytest.raises(ConfigError, match=match):
+        resolve_scenario(_file(tmp_path, body), sabc)
+
+
+def test_mill_limits_on_a_plant_with_one_mill_are_refused(tmp_path):
+    with pytest.raises(ConfigError, match=r"scenario\.mill_limits: .*lkab_ka2\.toml is not a "
+                                          r"circuit with several mills"):
+        resolve_scenario(_file(tmp_path, "mill_limits = { ball_mill = { max_power_kw = "
+                                         "3000.0 } }"), load_config(LKAB))
+
+
+def test_the_bundled_circuit_scenario_resolves(sabc):
+    sc = resolve_scenario(str(SCENARIO), sabc)
+    assert sc.mill_limits == {"ball_mill": {"max_power_kw": 3750.0}}
+
+
+@pytest.mark.slow
+def test_gtmms_mpc_on_a_circuit_records_and_draws_every_mill(tmp_path, capsys):
+    """End to end, three samples: each mill's filling and power are trends, the other
+    mill's power limit (set below its power at the start: 3710 kW) is counted as a
+    violation, the JSON says which limits the MPC holds, the plot has the mills' row."""
+    from gtmms_casadi.cli import main
+
+    body = SCENARIO.read_text(encoding="utf-8").replace(
+        "max_power_kw = 3750.0", "max_power_kw = 3600.0")
+    sc = tmp_path / "short.toml"
+    sc.write_text(body, encoding="utf-8")
+    out, png = tmp_path / "study.json", tmp_path / "study.png"
+    code = main(["mpc", str(SABC), "--scenario", str(sc), "--hours", "0.25",
+                 "--horizon-min", "15", "--baselines", "none", "--json", str(out),
+                 "--plot", str(png)])
+    printed = capsys.readouterr().out
+    assert code == 0
+    study = json.loads(out.read_text())
+    assert study["mill_limits"] == {
+        "sag": {"max_filling": 0.44, "max_power_kw": 4300.0, "held_by_mpc": True},
+        "ball_mill": {"max_filling": None, "max_power_kw": 3600.0, "held_by_mpc": False}}
+    tr = study["trends"]["MPC+EKF"]
+    n = len(tr["t_h"])
+    for key in ("filling_sag", "power_sag_kw", "filling_ball_mill", "power_ball_mill_kw"):
+        assert len(tr[key]) == n, key
+    # the configuration's own mill is the study's filling and power
+    assert tr["filling_sag"] == tr["filling"]
+    assert tr["power_sag_kw"] == tr["power_kw"]
+    assert 3600.0 < tr["power_ball_mill_kw"][0] < 3800.0
+    m = study["metrics"]["MPC+EKF"]
+    assert m["max_violation"]["power_ball_mill_kw"] > 0.0
+    assert m["violation_time_h"] > 0.0 and not m["meets_limits"]
+    assert m["max_violation"]["filling_sag"] == m["max_violation"]["filling"]
+    assert m["held_moves"] == 0
+    assert "ball_mill filling max 0.350, power max" in printed
+    assert "(limit 3600, monitored)" in printed
+    assert png.stat().st_size > 10_000
