@@ -68,8 +68,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .acceptance import (ACCEPTABLE, ACCEPTABLE_RESIDUAL_TOL, SUCCEEDED, accept,
-                         check_fits_in_mill)
+from .acceptance import (ACCEPTABLE, ACCEPTABLE_MASS_BALANCE_TOL, ACCEPTABLE_RESIDUAL_TOL,
+                         SUCCEEDED, accept, check_fits_in_mill)
 from .errors import InputError, SolverError
 from .mill import MillModel
 from .quiet import quiet_casadi
@@ -100,6 +100,10 @@ from .steady_state_limits import (CIRCUIT_GUESS_SWEEPS, DIAGNOSIS_IPOPT_OPTIONS,
                                   SIMULATION_START_H, STILL_RISING)
 from .steady_state_guess import SteadyStateGuess, guess_damping  # noqa: F401
 from .steady_state_diagnosis import SteadyStateDiagnosis
+from .steady_newton import LiftedSystem, newton_solve
+
+#: The paths of :meth:`SteadyStateSolver.solve` (the ``method`` option of the solver).
+METHODS = ("newton", "ipopt")
 
 @dataclass
 class SteadyState:
@@ -118,10 +122,16 @@ class SteadyState:
     #: which clause of the acceptance rule accepted it ("" for an unaccepted point returned
     #: with ``raise_on_failure=False``); see :mod:`gtmms_casadi.acceptance`
     accepted_by: str = ""
-    #: which path produced the point: "cold start" (the physically reasoned guess), "warm
-    #: start" (a given guess), or "start from a simulation (...)" when the cold start failed
-    #: and a short simulation gave the start point (the fallback, never silent)
+    #: which path produced the point, never silent: "newton from the cold start" (the
+    #: physically reasoned guess) or "... from the warm start" (a given guess); "ipopt from
+    #: the cold start (newton failed: why)" when IPOPT answered after Newton gave up; "cold
+    #: start" / "warm start" for a solver built with method="ipopt"; "start from a 2 h
+    #: simulation (...)" when the cold start failed and a short simulation gave the start
     method: str = ""
+    #: the solver that produced the point: "newton" or "ipopt"
+    solver_name: str = "ipopt"
+    #: Newton iterations spent (on the answer, or before the fallback to IPOPT)
+    newton_iterations: int = 0
 
     # --- named accessors
     @property
@@ -245,7 +255,8 @@ def steady_state_report(ss: SteadyState) -> dict:
     names = comps + (["media"] if m.has_balls else [])
     report = {
         "status": ss.status,
-        "solver": {"name": "ipopt", "iterations": ss.iterations, "wall_s": ss.wall_s,
+        "solver": {"name": ss.solver_name, "iterations": ss.iterations,
+                   "newton_iterations": ss.newton_iterations, "wall_s": ss.wall_s,
                    "max_residual": ss.residual, "residual_max": ss.residual,
                    "accepted_by": ss.accepted_by, "method": ss.method,
                    "residual_tolerance": ACCEPTABLE_RESIDUAL_TOL},
@@ -367,21 +378,54 @@ def transfer_streams(fs) -> list[str]:
 
 
 class SteadyStateSolver(SteadyStateGuess, SteadyStateDiagnosis):
-    """IPOPT steady-state solver of one model, built once and reused.
+    """Steady-state solver of one model, built once and reused: Newton on the lifted system
+    (:mod:`gtmms_casadi.steady_newton`) with IPOPT as its fallback, or IPOPT alone.
 
     Parameters
     ----------
     model: the :class:`~gtmms_casadi.mill.MillModel`.
     ipopt_options: overrides of :data:`DEFAULT_IPOPT_OPTIONS` (CasADi nlpsol options).
+    method: "newton" (Newton first, IPOPT from the same start if Newton fails, the result's
+        ``method`` saying so) or "ipopt" (today's IPOPT path alone).  Default: "newton",
+        or "ipopt" when ``ipopt_options`` are given (a caller who tunes IPOPT means IPOPT).
     """
 
-    def __init__(self, model: MillModel, ipopt_options: dict | None = None):
+    def __init__(self, model: MillModel, ipopt_options: dict | None = None,
+                 method: str | None = None):
+        if method is None:
+            method = "ipopt" if ipopt_options else "newton"
+        if method not in METHODS:
+            raise InputError(f"steady-state method: {method!r} is not one of "
+                             f"{', '.join(METHODS)}")
+        self.method = method
         self.model = model
         L = model.layout
         nx, nz = L.state.size, L.lifted.size
         self.nx, self.nz = nx, nz
         t0 = time.perf_counter()
-        self._residual, self._residual_jacobian = _residual_functions(model)
+        self.system = LiftedSystem(model)
+        self._residual, self._residual_jacobian = self.system.residual, self.system.jacobian
+        # the circuit's other GTMMS mills are kept in their power models' domains too
+        self._capped_units = [j for j, unit in enumerate(model.mill_units)
+                              if hasattr(unit, "model")]
+        self._n_balance = nx + nz
+        self.options = {**DEFAULT_IPOPT_OPTIONS, **SQUARE_SYSTEM_OPTIONS, **(ipopt_options or {})}
+        self._nlp = None
+        self._solver = None
+        self._quick_solver = None
+        #: set by explain_failure when no feed rate of the overload search solved
+        self._no_rate_context = None
+        #: time (s) to build IPOPT's NLP, None until it is first needed (the Newton path
+        #: needs it only for a fallback or a failure's diagnosis)
+        self.nlpsol_build_s = None
+        if method == "ipopt":
+            self.solver  # noqa: B018 - built now, as the IPOPT path always did
+        self.build_s = time.perf_counter() - t0
+
+    def _build_nlp(self) -> dict:
+        """The feasibility NLP of the IPOPT path (module docstring): the scaled residual,
+        the filling row of this mill and of the circuit's other GTMMS mills."""
+        model, L, nx, nz = self.model, self.model.layout, self.nx, self.nz
         w_hat = ca.MX.sym("w", nx + nz)
         scale = ca.MX.sym("scale", nx + nz)
         u = ca.MX.sym("u", L.inputs.size)
@@ -393,25 +437,21 @@ class SteadyStateSolver(SteadyStateGuess, SteadyStateDiagnosis):
         # MAX_FILLING (a steady state beyond it is an overloaded mill, reported as failure)
         _, filling = model.lifted_power_and_filling(w[nx:])
         g = ca.vertcat(g, filling / MAX_FILLING)
-        # the circuit's other GTMMS mills are kept in their power models' domains too
-        self._capped_units = [j for j, unit in enumerate(model.mill_units)
-                              if hasattr(unit, "model")]
         for j in self._capped_units:
             unit = model.mill_units[j]
             block = w[nx:][L.lifted.slice(f"unit:{unit.name}")]
             g = ca.vertcat(g, unit.model.lifted_power_and_filling(block)[1] / MAX_FILLING)
-        self._n_balance = nx + nz
-        nlp = {"x": w_hat, "p": ca.vertcat(u, p, scale), "f": 0, "g": g}
-        opts = {**DEFAULT_IPOPT_OPTIONS, **SQUARE_SYSTEM_OPTIONS, **(ipopt_options or {})}
-        self.options = opts
-        self._nlp = nlp
-        self._quick_solver = None
-        #: set by explain_failure when no feed rate of the overload search solved
-        self._no_rate_context = None
-        t1 = time.perf_counter()
-        self.solver = ca.nlpsol("steady_state", "ipopt", nlp, opts)
-        self.nlpsol_build_s = time.perf_counter() - t1
-        self.build_s = time.perf_counter() - t0
+        return {"x": w_hat, "p": ca.vertcat(u, p, scale), "f": 0, "g": g}
+
+    @property
+    def solver(self):
+        """IPOPT's solver of the steady-state NLP, built on first use."""
+        if self._solver is None:
+            t1 = time.perf_counter()
+            self._nlp = self._nlp or self._build_nlp()
+            self._solver = ca.nlpsol("steady_state", "ipopt", self._nlp, self.options)
+            self.nlpsol_build_s = time.perf_counter() - t1
+        return self._solver
 
     # ----------------------------------------------------------------- domain
     def filling_cap(self, u) -> float:
@@ -445,6 +485,8 @@ class SteadyStateSolver(SteadyStateGuess, SteadyStateDiagnosis):
         """Steady state at inputs ``u`` and parameters ``p`` (defaults from the config).
 
         ``guess``: a previous :class:`SteadyState` (warm start) or a state vector.
+        Newton first (``method="newton"``, the default: :meth:`_newton`), IPOPT from the same
+        start if Newton gives up (``method`` of the result says so and why).
         Raises :class:`SolverError` carrying IPOPT's status if it does not converge, or if
         it stops at the acceptable level without meeting the acceptance rule
         (:mod:`gtmms_casadi.acceptance`); ``raise_on_failure=False`` returns the point
@@ -455,23 +497,23 @@ class SteadyStateSolver(SteadyStateGuess, SteadyStateDiagnosis):
         m = self.model
         u, p = self._checked_inputs(u, p)
         t0 = time.perf_counter()
+        start = "cold start" if guess is None else "warm start"
+        x0, w0 = self._start_point(u, p, guess)
+        method, newton_its = start, 0
+        if self.method == "newton":
+            ss, why, newton_its = self._newton(w0, u, p, start)
+            if ss is not None:
+                ss.wall_s = time.perf_counter() - t0
+                return ss
+            method = f"ipopt from the {start} (newton failed: {why})"
         cap = self.filling_cap(u)
-        if isinstance(guess, SteadyState):
-            x0, z0 = guess.x.copy(), guess.z.copy()
-        else:
-            x0 = self.initial_guess(u, p) if guess is None else np.asarray(guess, dtype=float)
-            z0 = np.array(m.aggregates(x0, u, p).full()).ravel()
-        w0 = np.concatenate([x0, z0])
-        if not np.all(np.isfinite(w0)):
-            raise SolverError(self._nonfinite_message(x0, u, p, "the start point"),
-                              "invalid_number_in_guess")
         w, status, iterations, stats = self._ipopt(w0, u, p, cap, quick=_quick)
         w = self._polish(w, u, p)
         residual = float(np.max(np.abs(self._residual_scaled(w, u, p))))
         wall = time.perf_counter() - t0
         ss = SteadyState(model=m, x=w[:self.nx], z=w[self.nx:], u=u, p=p, status=status,
                          iterations=iterations, wall_s=wall, residual=residual,
-                         method="cold start" if guess is None else "warm start")
+                         method=method, solver_name="ipopt", newton_iterations=newton_its)
         if status not in (SUCCEEDED, ACCEPTABLE):
             if raise_on_failure:
                 self._no_rate_context = None
@@ -492,6 +534,66 @@ class SteadyStateSolver(SteadyStateGuess, SteadyStateDiagnosis):
             ss.outputs = m.evaluate_outputs(ss.x, u, p)
             return ss
         return self._accepted(ss, status, stats, raise_on_failure)
+
+    def _start_point(self, u, p, guess):
+        """(x0, w0 = [x0; z0]) of a solve: the cold-start guess, a given state or a previous
+        :class:`SteadyState`; raises :class:`SolverError` if it is not finite."""
+        m = self.model
+        if isinstance(guess, SteadyState):
+            x0, z0 = guess.x.copy(), guess.z.copy()
+        else:
+            x0 = self.initial_guess(u, p) if guess is None else np.asarray(guess, dtype=float)
+            z0 = np.array(m.aggregates(x0, u, p).full()).ravel()
+        w0 = np.concatenate([x0, z0])
+        if not np.all(np.isfinite(w0)):
+            raise SolverError(self._nonfinite_message(x0, u, p, "the start point"),
+                              "invalid_number_in_guess")
+        return x0, w0
+
+    def _newton(self, w0, u, p, start: str):
+        """The Newton path (:mod:`gtmms_casadi.steady_newton`) from w0: (the accepted
+        :class:`SteadyState`, "", iterations) or (None, why it gave up, iterations).  A
+        converged point is an answer only inside the filling caps, inside the model's
+        domain and the mill's volume, with its mass balance closed to
+        ACCEPTABLE_MASS_BALANCE_TOL (:mod:`gtmms_casadi.acceptance`); otherwise the IPOPT
+        path takes over from w0, as it would have without Newton."""
+        m = self.model
+        run = newton_solve(self.system, w0, u, p, self.scale_floor(u))
+        if not run.converged:
+            return None, f"{run.reason} after {run.iterations} iterations", run.iterations
+        beyond = self._beyond_caps(run.w, u)
+        if beyond:
+            return None, f"it converged {beyond}", run.iterations
+        ss = SteadyState(model=m, x=run.w[:self.nx], z=run.w[self.nx:], u=u, p=p,
+                         status=SUCCEEDED, iterations=run.iterations, wall_s=0.0,
+                         residual=run.residual, method=f"newton from the {start}",
+                         solver_name="newton", newton_iterations=run.iterations)
+        try:
+            ss = self._accepted(ss, SUCCEEDED, {}, raise_on_failure=True)
+        except SolverError as exc:
+            return None, f"its point was refused: {exc.message}", run.iterations
+        mb = ss.mass_balance_relative_error()
+        if not mb <= ACCEPTABLE_MASS_BALANCE_TOL:
+            return None, (f"its mass balance closes only to {mb:.3g} (relative), more than "
+                          f"{ACCEPTABLE_MASS_BALANCE_TOL:g}"), run.iterations
+        return ss, "", run.iterations
+
+    def _beyond_caps(self, w, u) -> str:
+        """Where a converged Newton point leaves the filling caps the IPOPT path imposes
+        ("" if it does not): this mill's and the circuit's other GTMMS mills'."""
+        m, L = self.model, self.model.layout
+        fill, cap = m.filling_of(w[:self.nx]), self.filling_cap(u)
+        if fill > cap * (1.0 + 1e-9):
+            return f"at charge filling J = {fill:.3f}, beyond the cap J <= {cap:.3f}"
+        z = w[self.nx:]
+        for j, cap_j in zip(self._capped_units, self.unit_filling_caps(u)):
+            unit = m.mill_units[j]
+            block = z[L.lifted.slice(f"unit:{unit.name}")]
+            fill_j = float(unit.model.lifted_power_and_filling(block)[1])
+            if fill_j > cap_j * (1.0 + 1e-9):
+                return (f"with mill {unit.name!r} at charge filling J = {fill_j:.3f}, beyond "
+                        f"its cap J <= {cap_j:.3f}")
+        return ""
 
     def _checked_inputs(self, u, p):
         """(u, p) as arrays, the config's where None; raises :class:`InputError` for inputs
@@ -571,6 +673,7 @@ class SteadyStateSolver(SteadyStateGuess, SteadyStateDiagnosis):
         """The same NLP with few iterations and a wall-time limit (DIAGNOSIS_IPOPT_OPTIONS),
         for the extra solves that explain a failure; built on first use (a few ms)."""
         if self._quick_solver is None:
+            self._nlp = self._nlp or self._build_nlp()
             self._quick_solver = ca.nlpsol("steady_state_diagnosis", "ipopt", self._nlp,
                                            {**self.options, **DIAGNOSIS_IPOPT_OPTIONS})
         return self._quick_solver
@@ -637,34 +740,6 @@ class SteadyStateSolver(SteadyStateGuess, SteadyStateDiagnosis):
         return best
 
 
-
-
-def _residual_functions(model: MillModel):
-    """The square residual F(w, u, p) = [xdot; alg] in w = (x, z), and its Jacobian in w.
-
-    F carries the model's structured Jacobian (:attr:`MillModel.dae_jacobian`) as its
-    custom Jacobian, so that an NLP built on it never differentiates the breakage matrices
-    by AD; u and p are declared non-differentiable (the steady-state NLP varies only w).
-    """
-    L = model.layout
-    nx, nz = L.state.size, L.lifted.size
-    w = ca.SX.sym("w", nx + nz)
-    u = ca.SX.sym("u", L.inputs.size)
-    p = ca.SX.sym("p", len(model.parameters))
-    x, z = w[:nx], w[nx:]
-    xdot, alg = model.dae(x, z, u, p)
-    jx, jz, ax, az = model.dae_jacobian(x, z, u, p)
-    jac_w = ca.blockcat([[jx, jz], [ax, az]])
-    out = ca.SX.sym("out", nx + nz)
-    jacobian = ca.Function("jac_mill_residual", [w, u, p, out],
-                           [jac_w, ca.SX(nx + nz, u.numel()), ca.SX(nx + nz, p.numel())],
-                           ["w", "u", "p", "out_F"], ["jac_F_w", "jac_F_u", "jac_F_p"])
-    residual = ca.Function("mill_residual", [w, u, p], [ca.vertcat(xdot, alg)],
-                           ["w", "u", "p"], ["F"],
-                           {"custom_jacobian": jacobian, "jac_penalty": 0,
-                            "is_diff_in": [True, False, False]})
-    jac_fn = ca.Function("mill_residual_jacobian", [w, u, p], [jac_w], ["w", "u", "p"], ["J"])
-    return residual, jac_fn
 
 
 def _check_finite(v, name):

@@ -7,9 +7,10 @@ domain.  A mixin of :class:`~gtmms_casadi.steady_state.SteadyStateSolver`.
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import solve_triangular
+from scipy.linalg import lapack
 
 from .errors import SolverError
+from .steady_newton import BufferedFunction
 from .steady_state_limits import (CIRCUIT_GUESS_SWEEPS, DOMAIN_MARGIN, GUESS_DOMAIN_FRACTION,
                                   MAX_FILLING)
 
@@ -57,7 +58,7 @@ class SteadyStateGuess:
             x = self._sump_guess(x, u, p)
             x = self._mill_units_guess(x, u, p, x)
         for _ in range(sweeps):
-            r = m.rate_terms_numeric(x, u, p)
+            r = self._rate_terms(x, u, p)
             if not all(np.all(np.isfinite(v)) for v in r.values()):
                 raise SolverError(self._nonfinite_message(x, u, p, "the initial guess"),
                                   "invalid_number_in_guess")
@@ -116,6 +117,20 @@ class SteadyStateGuess:
                 out[inner.layout.state.slice("holdup")] *= cap / fill
             new[L.state.slice(key)] = out
         return new
+
+    def _rate_terms(self, x, u, p) -> dict:
+        """:meth:`MillModel.rate_terms_numeric` through a buffered evaluation
+        (:class:`~gtmms_casadi.steady_newton.BufferedFunction`: the same numbers without
+        the DM-to-numpy conversion, which cost more than the evaluation)."""
+        fn = getattr(self, "_rate_terms_fn", None)
+        if fn is None:
+            fn = self._rate_terms_fn = BufferedFunction(self.model.rate_terms)
+        C, K, n = self.model.layout.C, self.model.layout.K, self.model.layout.n
+        out = fn(x, u, p)
+        s, t, b, tw = (fn.dense(v, i) for i, v in enumerate(out))
+        return {"s": s.T.reshape(K, C, n).transpose(1, 0, 2),
+                "t": t.T.reshape(K, C, n).transpose(1, 0, 2),
+                "b": b.reshape(n, K, C, n).transpose(2, 1, 0, 3), "tw": tw.ravel()}
 
     def _transport_exponent(self, p) -> float:
         """The hold-up exponent alpha of the rate of passage (``transport.exponent``) in p."""
@@ -190,4 +205,10 @@ def _solve_lower(a: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     if np.any(diag <= 0):
         a = a.copy()
         a[np.diag_indices_from(a)] = np.maximum(diag, 1e-9)
-    return np.maximum(solve_triangular(a, rhs, lower=True, check_finite=False), 0.0)
+    # LAPACK's triangular solve directly: scipy's solve_triangular wrapper costs ~20 us a
+    # call, five times the solve, and the guess makes C K of them per sweep
+    sol, info = lapack.dtrtrs(a, rhs, lower=1)
+    if info != 0:
+        raise SolverError("the cold-start guess met a singular segment balance (a size "
+                          "class with neither breakage nor transport)", "singular_guess")
+    return np.maximum(sol, 0.0)

@@ -112,7 +112,7 @@ def test_steep_transport_exponents_solve_and_match_a_long_simulation(alpha):
     steady state to ~1e-6 of the hold-up, well inside the 1e-5 asserted."""
     model = _lkab(transport__exponent=alpha)
     ss = SteadyStateSolver(model).solve()
-    assert ss.accepted_by == "Solve_Succeeded" and ss.method == "cold start"
+    assert ss.accepted_by == "Solve_Succeeded" and ss.method == "newton from the cold start"
     res = Simulator(model).run(hours=48.0, points=5)
     assert ss.holdup_t() == pytest.approx(float(res.holdup_t()[-1]), rel=1e-5)
     assert ss.filling == pytest.approx(float(res.filling[-1]), abs=1e-5)
