@@ -245,30 +245,47 @@ class FitResult:
                 f"(95 % CI {ci[0]:.4g} .. {ci[1]:.4g}{bound}), start {self.start[i]:.6g}")
 
     def write_config(self, path, source_text: str | None = None, date: str | None = None):
-        """Write the fitted configuration as TOML with a provenance comment per value.
+        """Write the fitted configuration as TOML with a provenance comment per value; returns
+        the text written at ``path``.
 
         With the original file text (default: read from the config's source if it is a
         file) only the fitted values are rewritten, comments kept; otherwise the config is
-        written out whole by :func:`estimation.toml_writer.dump_toml`.
+        written out whole by :func:`estimation.toml_writer.dump_toml`.  On a circuit each
+        value goes to its own unit's table, and a value of a mill defined in its own file to
+        a new copy of that file beside ``path`` (:meth:`fitted_texts`).
         """
         from pathlib import Path
 
-        from .toml_writer import dump_toml, rewrite_values
+        texts = self.fitted_texts(path, source_text, date)
+        for target, text in texts.items():
+            Path(target).write_text(text)
+        return texts[Path(path)]
 
-        if source_text is None:
-            src = Path(self.model.config.source)
-            source_text = src.read_text() if src.is_file() else None
+    def _provenances(self, date: str | None) -> dict:
         # six significant digits: far below any standard error, and readable
-        values = {n: (float(f"{v:.6g}"), self.provenance(n, date))
-                  for n, v in zip(self.names, self.estimate)}
+        return {n: (float(f"{v:.6g}"), self.provenance(n, date))
+                for n, v in zip(self.names, self.estimate)}
+
+    def fitted_texts(self, path, source_text: str | None = None,
+                     date: str | None = None) -> dict:
+        """{path: text} of the fitted configuration at ``path`` (and of each new mill file
+        of a circuit's other mills: ``<path stem>.<unit>.toml``;
+        :func:`estimation.toml_writer.fitted_texts`)."""
+        from pathlib import Path
+
+        from .toml_writer import dump_toml, fitted_texts, rewrite_values
+
+        values = self._provenances(date)
+        src = Path(self.model.config.source)
+        if source_text is None and src.is_file():
+            return fitted_texts(self.model.config, values, path)
         if source_text is None:
             raw = self.to_config().raw
             text = (f"# fitted to {self.survey_names} on {date or datetime.date.today()}\n"
                     + dump_toml(raw, comments={k: c for k, (_, c) in values.items()}))
         else:
             text = rewrite_values(source_text, values)
-        Path(path).write_text(text)
-        return text
+        return {Path(path): text}
 
     def report(self) -> dict:
         """JSON-ready summary (what ``gtmms fit --json`` writes)."""
@@ -311,8 +328,15 @@ class FitResult:
 
 
 def _steady_summary(ss) -> dict:
-    return {"power_kW": ss.power_kw, "holdup_t": ss.holdup_t(), "filling": ss.filling,
-            "p80_mm": {**{c: ss.p80_mm(c) for c in ss.components}, "blend": ss.p80_mm()}}
+    """The steady state at the estimate: the primary mill's power, hold-up, filling, the
+    product P80s and, on a circuit with several mills, each mill's power, filling and
+    hold-up (``mills``)."""
+    out = {"power_kW": ss.power_kw, "holdup_t": ss.holdup_t(), "filling": ss.filling,
+           "p80_mm": {**{c: ss.p80_mm(c) for c in ss.components}, "blend": ss.p80_mm()}}
+    if ss.model.is_circuit and len(ss.model.mill_names) > 1:
+        out["mills"] = {name: {k: m[k] for k in ("power_kW", "filling_fraction", "holdup_t")}
+                        for name, m in ss.report()["mills"].items()}
+    return out
 
 
 def _certificate_progress(label: str):

@@ -127,10 +127,7 @@ def cmd_fit(args) -> int:
         _save_plot(plot_fit, args.plot, result)
     written = bool(args.write_config) and (not refused or args.force)
     if written:
-        from gtmms_casadi.outputs import atomic_path
-
-        with atomic_path(args.write_config) as tmp:
-            result.write_config(tmp)
+        _write_fitted(result, args, config)
     if args.json != "-":
         _print_summary(result, args, written)
     if args.write_config and refused:
@@ -144,6 +141,32 @@ def cmd_fit(args) -> int:
                   file=sys.stderr)
             return 3
     return 0
+
+
+def mill_files(config) -> list[str]:
+    """The mill files a circuit's units name (``flowsheet.units.<unit>.config``), as paths."""
+    from pathlib import Path
+
+    out = []
+    for unit in config.raw.get("flowsheet", {}).get("units", {}).values():
+        ref = unit.get("config") if isinstance(unit, dict) else None
+        if isinstance(ref, str):
+            path = Path(ref)
+            out.append(str(path if path.is_absolute() else Path(config.source).parent / path))
+    return out
+
+
+def _write_fitted(result, args, config) -> None:
+    """The fitted config at --write-config and, for a circuit's mill defined in its own file,
+    the fitted copy of that file beside it (each all-or-nothing; none of them an input)."""
+    from gtmms_casadi.outputs import Output, check_outputs, write_text
+
+    texts = result.fitted_texts(args.write_config)
+    extra = [Output("--write-config (mill file)", str(p), "toml") for p in list(texts)[1:]]
+    check_outputs(extra, [args.config, *args.survey, *mill_files(config)])
+    for path, text in texts.items():
+        write_text(path, text)
+    args.fitted_files = [str(p) for p in texts]
 
 
 def _print_summary(result, args, written: bool):
@@ -196,12 +219,27 @@ def _print_summary(result, args, written: bool):
         print(f"  {head}: power {ss.power_kw:.0f} kW, hold-up {ss.holdup_t():.1f} t, "
               f"P80 " + ", ".join(f"{c} {ss.p80_mm(c):.3g}" for c in ss.components)
               + f", blend {ss.p80_mm():.3g} mm")
+        mills = _mill_figures(ss)
+        if len(mills) > 1:
+            print("    mills: " + "; ".join(
+                f"{name} {m['power_kW']:.0f} kW, J {m['filling_fraction']:.3f}, hold-up "
+                f"{m['holdup_t']:.1f} t" for name, m in mills.items()))
     for note in result.notes:
         print(f"  note: {note}")
     if args.plot:
         print(f"  plot: {args.plot}")
     if written:
         print(f"  fitted config: {args.write_config}")
+        for extra in getattr(args, "fitted_files", [])[1:]:
+            print(f"  fitted mill file: {extra} (named by the fitted config)")
+
+
+def _mill_figures(ss) -> dict:
+    """Each mill's power, filling and hold-up at a steady state of a circuit (empty for a
+    mill alone): the steady state's report ``mills``."""
+    if not ss.model.is_circuit:
+        return {}
+    return ss.report().get("mills", {})
 
 
 def register(subparsers) -> None:

@@ -43,7 +43,9 @@ class Observables:
     Blocks (a :class:`~gtmms_casadi.layout.VectorLayout`; passing in %, rows = components,
     last row = blend): ``product`` (C+1, n), ``contents`` (C+1, n) of the whole mill,
     ``contents_segment`` (K, C+1, n), ``feed`` (C+1, n), ``power_kw``, ``holdup_t``,
-    ``holdup_component_t`` (C), ``volumetric_fraction`` (C).
+    ``holdup_component_t`` (C), ``volumetric_fraction`` (C); a circuit adds
+    ``circuit_stream`` (S, C+1, n) and, by mill (:attr:`MillModel.mill_names`, the primary
+    first), ``mill_power_kw`` (M) and ``mill_holdup_t`` (M).
     """
 
     def __init__(self, model):
@@ -52,16 +54,19 @@ class Observables:
         C, K, n = L.C, L.K, L.n
         self.streams = model.flowsheet.stream_names if model.is_circuit else []
         S = len(self.streams)
+        x = ca.SX.sym("x", L.state.size)
+        u = ca.SX.sym("u", L.inputs.size)
+        p = ca.SX.sym("p", len(model.parameters))
+        out = model.outputs(x=x, u=u, p=p)
+        self.mills = list(model.mill_names) if "mill_power_kw" in out else []
+        M = len(self.mills)
         self.layout = VectorLayout([
             ("product", (C + 1, n)), ("contents", (C + 1, n)),
             ("contents_segment", (K, C + 1, n)), ("feed", (C + 1, n)),
             ("power_kw", ()), ("holdup_t", ()), ("holdup_component_t", (C,)),
             ("volumetric_fraction", (C,)), *([("circuit_stream", (S, C + 1, n))] if S else []),
+            *([("mill_power_kw", (M,)), ("mill_holdup_t", (M,))] if M else []),
         ])
-        x = ca.SX.sym("x", L.state.size)
-        u = ca.SX.sym("u", L.inputs.size)
-        p = ca.SX.sym("p", len(model.parameters))
-        out = model.outputs(x=x, u=u, p=p)
         blend_in = u[L.inputs.slice("blend")]
         feed_ret = model.feed_retained
         # 0/0 guards as the model's own outputs use: an empty stream reads as the feed's shape
@@ -90,10 +95,11 @@ class Observables:
         for k in range(S):
             rows = [out["stream_solids_tph"][k * C + c, :].T for c in range(C)]
             circuit += [pct(rows[c], c) for c in range(C)] + [pct(sum(rows), C)]
+        mills = [out["mill_power_kw"], out["mill_holdup_t"]] if M else []
         y = ca.vertcat(*[ca.vertcat(*blocks[b]) for b in
                          ("product", "contents", "contents_segment", "feed")],
                        out["power_kw"], sum(hold_c), *hold_c,
-                       *[v / (vol_total + 1e-9) for v in vol], *circuit)
+                       *[v / (vol_total + 1e-9) for v in vol], *circuit, *mills)
         assert y.numel() == self.layout.size
         self.function = ca.Function("observables", [x, u, p], [y], ["x", "u", "p"], ["y"])
         self.jac_x = ca.Function("dy_dx", [x, u, p], [ca.jacobian(y, x)])
@@ -136,6 +142,9 @@ class Observables:
         head, _, comp = quantity.partition(".")
         if quantity in ("power_kw", "holdup_t"):
             h[self.layout.index(quantity)] = 1.0
+        elif head in ("power_kw", "holdup_t") and comp in self.mills and \
+                comp not in self.model.components:
+            h[self.layout.index(f"mill_{head}", self.mills.index(comp))] = 1.0
         elif head == "holdup_t":
             h[self.layout.index("holdup_component_t", self.model.layout.component_index(comp))] = 1.0
         elif head == "volumetric_fraction":
@@ -156,7 +165,8 @@ def model_observation(ss: SteadyState, key: StreamKey, size_mm: float) -> float:
 
 
 def model_scalar(ss: SteadyState, quantity: str) -> float:
-    """A scalar measurement (``power_kw``, ``holdup_t[.c]``, ``volumetric_fraction.c``)."""
+    """A scalar measurement (``power_kw``, ``holdup_t[.c]``, ``volumetric_fraction.c``; in a
+    circuit ``power_kw.<mill>``, ``holdup_t.<mill>``)."""
     obs = Observables.of(ss.model)
     return float(obs.scalar_row(quantity) @ obs.evaluate(ss.x, ss.u, ss.p))
 

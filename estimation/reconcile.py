@@ -2,8 +2,12 @@
 
 A survey as a network (:mod:`estimation.network`).  A circuit config (``[flowsheet]``) gives
 one node per unit and its streams (:func:`_network_layout`: screens, cyclones, sumps and
-mixers conserve every size class; the mill and a crusher break particles and conserve only
-solids by component and water; a sump or mixer with dilution water does not balance water).
+mixers conserve every size class; every mill - the file's own, each other ``gtmms_mill``
+unit and each ``ball_mill_perfect_mixing`` unit, :attr:`MillModel.mill_names` - and a crusher
+break particles and conserve only solids by component and water; a sump or mixer with
+dilution water does not balance water).  The crash-stop contents (``contents``,
+``holdup_t``, ``volumetric_fraction``) are the primary mill's; each mill's ``power_kw.<mill>``
+and ``holdup_t.<mill>`` enter no balance and pass through.
 The mill alone is one breaking node ``mill`` from the stream ``feed`` to the stream
 ``product`` (the discharge), and the inventories ``contents`` (the whole mill, as emptied at
 a crash stop) and ``contents.K`` (segment K) attached to no node.  What balances, and so
@@ -50,6 +54,11 @@ from .network import BLEND, Measurement, Network, Node, Reconciler
 from .survey import SizeData, Survey
 
 
+#: Unit kinds that break particles (by size only the solids of each component and the water
+#: balance across them); the mills are known to the model by name (``MillModel.mill_names``).
+BREAKING_KINDS = ("gtmms_mill", "ball_mill_perfect_mixing", "crusher_whiten")
+
+
 def _stream_name(key) -> str:
     if key.stream == "contents" and key.segment is not None:
         return f"contents.{key.segment}"
@@ -71,7 +80,9 @@ def survey_network(model, survey: Survey, weights: dict | None = None):
     meas: list[Measurement] = _input_measurements(model, survey, over, feed, notes)
     inventories = set()
     meas += _flow_measurements(survey, groups, over, product)
-    contents_q = [q for q in sc if q.partition(".")[0] in ("holdup_t", "volumetric_fraction")]
+    per_mill = survey.mill_quantities(model)
+    contents_q = [q for q in sc if q.partition(".")[0] in ("holdup_t", "volumetric_fraction")
+                  and q not in per_mill]
     if contents_q or any(_stream_name(s.key) == "contents" for s in survey.streams):
         streams.append("contents")
         inventories.add("contents")
@@ -86,7 +97,7 @@ def survey_network(model, survey: Survey, weights: dict | None = None):
         for x, v in zip(s.sizes_mm, s.passing_percent):
             meas.append(Measurement(("passing", name, s.key.component, float(x)), float(v), sig,
                                     f"{s.key.label} at {x:g} mm", "% passing"))
-    passed = [q for q in sc if q in ("power_kw", "speed_fraction")]
+    passed = [q for q in sc if q in ("power_kw", "speed_fraction") or q in per_mill]
     if passed:
         notes.append(f"{', '.join(passed)}: in no balance, passed through unchanged")
     # a one-component model may call its component "blend" (all the ore): in the network
@@ -213,18 +224,22 @@ def _network_layout(model, survey: Survey):
     """(fresh feed stream, product stream or None, streams, nodes) of the balance: the mill
     alone (feed -> mill -> product), or a circuit's flowsheet, every unit a node (the mill
     and a crusher break particles: only mass by component and water balance there; a sump or
-    mixer with dilution water does not balance water, the water added being unmeasured)."""
+    mixer with dilution water does not balance water, the water added being unmeasured).
+    Every mill of the circuit breaks (the model's :attr:`~MillModel.mill_names`: the file's own
+    mill, the other ``gtmms_mill`` units and the perfect-mixing ball mills), whatever its
+    kind."""
     if not model.is_circuit:
         return "feed", "product", ["feed", "product"], [
             Node("mill", ("feed",), ("product",), conserves_size=False)]
     fs = model.flowsheet
     g = fs.graph
+    breaking = set(model.mill_names) | {n for n, unit in g.units.items()
+                                        if unit.kind in BREAKING_KINDS}
     nodes = []
     for name, unit in g.units.items():
         inputs = tuple(n for names in g.inlet_streams(name).values() for n in names)
         outputs = tuple(g.outlet_streams(name).values())
-        nodes.append(Node(name, inputs, outputs,
-                          conserves_size=unit.kind not in ("gtmms_mill", "crusher_whiten"),
+        nodes.append(Node(name, inputs, outputs, conserves_size=name not in breaking,
                           conserves_water=unit.parameters.get("water_addition_tph", 0.0) == 0))
     products = g.products
     return fs.feed, (products[0] if len(products) == 1 else None), list(fs.stream_names), nodes

@@ -28,7 +28,11 @@ numbers; an empty sigma means the calibration's default (see
   ratio of the ore, GTMMS III section 4: 0.66/0.34 for KA2);
 * measured discharge flows, used only by the reconciliation (:mod:`estimation.reconcile`):
   ``product_rate_tph`` (solids in the mill discharge, t/h), ``product_water_tph`` (t/h); in a
-  circuit also ``rate_tph.<stream>`` and ``water_tph.<stream>`` of any named stream.
+  circuit also ``rate_tph.<stream>`` and ``water_tph.<stream>`` of any named stream;
+* in a circuit, each mill's figures by its unit name: ``power_kw.<mill>`` (net power, kW)
+  and ``holdup_t.<mill>`` (ore held, t; a load cell), fitted by :mod:`estimation.calibration`
+  (``power_kw`` and ``holdup_t`` alone are the primary mill's, the one of the file's own
+  sections).  ``holdup_t.<name>`` is a component's hold-up where ``name`` is a component.
 
 The **size table** has a size column ``size_mm`` (mm, sieve apertures, strictly sorted:
 coarsest first as survey sheets are printed, or finest first; stored coarsest first) and
@@ -69,6 +73,8 @@ MEASURED_QUANTITIES = ("power_kw", "holdup_t")
 FLOW_QUANTITIES = ("product_rate_tph", "product_water_tph")
 #: Quantities that take a ``.<component>`` suffix.
 COMPONENT_QUANTITIES = ("blend", "holdup_t", "volumetric_fraction")
+#: Measurements of one mill of a circuit: ``power_kw.<mill>`` (kW), ``holdup_t.<mill>`` (t).
+MILL_QUANTITIES = ("power_kw", "holdup_t")
 #: measured flows of a circuit's named stream (``rate_tph.<stream>``: solids, t/h;
 #: ``water_tph.<stream>``: water, t/h), used only by the reconciliation
 STREAM_FLOW_QUANTITIES = ("rate_tph", "water_tph")
@@ -171,8 +177,20 @@ class Survey:
         """Component names the survey mentions (without ``blend``)."""
         names = {s.key.component for s in self.streams}
         names |= {q.split(".", 1)[1] for q in self.scalars
-                  if "." in q and q.partition(".")[0] not in STREAM_FLOW_QUANTITIES}
+                  if "." in q and q.partition(".")[0] not in STREAM_FLOW_QUANTITIES + ("power_kw",)}
         return names - {BLEND}
+
+    def mill_quantities(self, model) -> dict[str, str]:
+        """quantity -> mill of the survey's per-mill measurements on ``model``
+        (``power_kw.<mill>``, ``holdup_t.<mill>``; a component's name is the component's)."""
+        mills = model.mill_names if model.is_circuit else []
+        comps = set(model.components)
+        out = {}
+        for q in self.scalars:
+            head, _, name = q.partition(".")
+            if head in MILL_QUANTITIES and name and name not in comps and name in mills:
+                out[q] = name
+        return out
 
     def stream_flows(self) -> dict[str, str]:
         """quantity -> circuit stream of the measured stream flows (``rate_tph.<stream>``,
@@ -188,8 +206,20 @@ class Survey:
         """Raise if the survey names a component or segment the model does not have, or a
         size outside the model's sieve range (``model``: a MillModel)."""
         comps = set(model.components)
-        unknown = self.components - comps
+        mills = model.mill_names if model.is_circuit else []
+        per_mill = self.mill_quantities(model)
+        for q in self.scalars:
+            head, _, name = q.partition(".")
+            if head == "power_kw" and name and q not in per_mill:
+                where = (f"the circuit's mills are {mills}" if mills else
+                         "the configuration has no [flowsheet]: give power_kw alone")
+                raise InputError(f"{self.name}: {q}: unknown mill {name!r} ({where})")
+        unknown = self.components - comps - set(per_mill.values())
         if unknown:
+            if mills:
+                raise InputError(f"{self.name}: unknown component(s) or mill(s) "
+                                 f"{sorted(unknown)}; the model has components "
+                                 f"{model.components} (and 'blend' for all ore) and mills {mills}")
             raise InputError(f"{self.name}: unknown component(s) {sorted(unknown)}; the model "
                              f"has {model.components} (and 'blend' for all ore)")
         K = model.layout.K
@@ -229,7 +259,8 @@ def _check_quantity_name(q: str, where: str):
     if q in INPUT_QUANTITIES or q in MEASURED_QUANTITIES or q in FLOW_QUANTITIES:
         return
     head, _, comp = q.partition(".")
-    if head in COMPONENT_QUANTITIES and comp and "." not in comp and comp != BLEND:
+    if head in COMPONENT_QUANTITIES + MILL_QUANTITIES and comp and "." not in comp \
+            and comp != BLEND:
         return
     if head in STREAM_FLOW_QUANTITIES and comp and "." not in comp:
         return
@@ -237,7 +268,8 @@ def _check_quantity_name(q: str, where: str):
         f"{where}unknown survey quantity {q!r}; allowed: "
         f"{list(INPUT_QUANTITIES + MEASURED_QUANTITIES + FLOW_QUANTITIES)}"
         f", {[c + '.<component>' for c in COMPONENT_QUANTITIES]} and, for a circuit's "
-        f"streams, {[c + '.<stream>' for c in STREAM_FLOW_QUANTITIES]}")
+        f"streams, {[c + '.<stream>' for c in STREAM_FLOW_QUANTITIES]} and mills, "
+        f"{[c + '.<mill>' for c in MILL_QUANTITIES]}")
 
 
 def _check_scalar(q: str, v: float, where: str):

@@ -127,3 +127,40 @@ def test_sweep_refuses_an_unknown_key_of_a_mill_unit(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "flowsheet.units.ball_mill.rd_per_h.7" in err
     assert "flowsheet.units.ball_mill.rd_per_h.1" in err
+
+
+# ----------------------------------------------------------------------------- reconcile
+
+SURVEYS = ROOT / "examples" / "surveys"
+
+
+def test_reconcile_treats_every_mill_of_a_circuit_as_a_mill(sabc):
+    """The perfect-mixing ball mill breaks: across it only the solids by component and the
+    water balance.  Before, it was balanced by size like a classifier (only gtmms_mill units
+    were mills), and the SABC survey (the ball mill's feed and discharge sized) failed the
+    global test at chi-square 11234 on 37 dof with five false gross errors."""
+    from estimation.reconcile import reconcile_survey
+    from estimation.survey import read_survey
+
+    model, _, _ = sabc
+    clean = reconcile_survey(model, read_survey(SURVEYS / "sabc_synthetic.csv"))
+    nodes = {n.name: n for n in clean.network.nodes}
+    assert not nodes["ball_mill"].conserves_size and not nodes["sag"].conserves_size
+    assert nodes["cyclones"].conserves_size and nodes["sump"].conserves_size
+    assert clean.first["dof"] > 20 and clean.passes_global_test and not clean.gross_errors
+    # each mill's power and hold-up are measurements of no balance: passed through
+    assert any("power_kw.ball_mill" in n and "passed through" in n for n in clean.notes)
+
+
+def test_reconcile_finds_the_gross_error_planted_in_a_sabc_survey(sabc):
+    """The same survey with the cyclone feed's 0.125 mm point read 6 points high: found at
+    that point (the sump and the cyclones balance it), the rest then passes."""
+    from estimation.reconcile import reconcile_survey
+    from estimation.survey import read_survey
+
+    model, _, _ = sabc
+    r = reconcile_survey(model, read_survey(SURVEYS / "sabc_gross_error.csv"))
+    assert not r.first["chi_square"] <= r.first["chi_square_critical_95"]
+    assert [g["label"] for g in r.gross_errors] == ["cyclone_feed.blend at 0.125 mm"]
+    assert r.gross_errors[0]["estimated_error"] == pytest.approx(6.0, abs=1.5)
+    assert r.passes_global_test
