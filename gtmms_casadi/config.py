@@ -104,6 +104,11 @@ class PowerConfig:
     #: one cone end's length and the trunnion diameter inside liners (m), GTMMS III Table 2
     cone_length_m: float = 0.0
     trunnion_diameter_m: float = 0.0
+    #: the mill's inside-liner dimensions (:class:`gtmms_casadi.power.MillDimensions`) and
+    #: the power model's keyword options (``k``; ``K``, ``A``), validated with the config
+    #: (:func:`_power_model_of`) so that the model's build checks nothing
+    dimensions: object = None
+    model_options: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -268,6 +273,33 @@ def _check_trunnion(power: PowerConfig, mill: MillGeometry) -> None:
         raise ConfigError("power.trunnion_diameter_m",
                           f"{power.trunnion_diameter_m:g} m must be smaller than "
                           f"mill.diameter_m = {mill.diameter_m:g} m")
+
+
+#: The [power] keys of each model's constants -> the power model's keyword (gtmms_casadi.power).
+POWER_OPTION_KEYWORDS = {"morrell": {"k": "k"}, "austin": {"austin_k": "K", "austin_a": "A"}}
+
+
+def _power_model_of(power: PowerConfig, mill: MillGeometry) -> PowerConfig:
+    """``power`` with the mill's dimensions and the model's keyword options (Austin's model
+    also takes the ball filling and density), all checked here, at reading."""
+    import dataclasses
+
+    from .power import MillDimensions
+
+    names = POWER_OPTION_KEYWORDS[power.model]
+    wrong = sorted(set(power.options) - set(names))
+    if wrong:
+        raise ConfigError(f"power.{wrong[0]}", f"does not apply to power.model = "
+                                               f"{power.model!r} (its constants: {sorted(names)})")
+    options = {names[k]: v for k, v in power.options.items()}
+    if power.model == "austin":
+        options.update(ball_filling=mill.ball_filling, ball_density_t_m3=mill.ball_density_t_m3)
+    try:
+        dims = MillDimensions(mill.diameter_m, mill.length_m, power.cone_length_m,
+                              power.trunnion_diameter_m)
+    except InputError as exc:
+        raise ConfigError("power.trunnion_diameter_m", str(exc)) from None
+    return dataclasses.replace(power, dimensions=dims, model_options=options)
 
 
 def _breakage(t: _Table, n: int) -> dict:
@@ -594,6 +626,7 @@ def parse_config(data: dict, source: str = "<dict>") -> MillConfig:
     mill = _mill(root.table("mill", required=True))
     power = _power(root.table("power"))
     _check_trunnion(power, mill)
+    power = _power_model_of(power, mill)
     check_speed_fraction(mill.speed_fraction, power.model)
     breakage = _breakage(root.table("breakage"), n)
     appearance = _appearance(root.table("appearance"), components, sieves)

@@ -5,7 +5,7 @@
 with the energy split between components in each segment, the breakage rates s and matrices
 b of each component (energy-based, Austin's or constant), the rates of passage t (internal
 classification, grate discharge) and the water's.  A mixin of
-:class:`gtmms_casadi.mill.MillModel`; the lifted aggregates it reads are
+:class:`gtmms_casadi.gtmms_mill_model.GtmmsMillModel`; the lifted aggregates it reads are
 :mod:`gtmms_casadi.mill_equations`'.
 """
 
@@ -55,7 +55,7 @@ class MillBalance:
                 s, b = self._breakage_terms(par, agg, ci, k, S, A, segment_power, e_dem, weights)
                 t = self._passage_rate(agg, k, internal[ci] * (k_segment * hold_factor)
                                        if k < K - 1 else None)
-                if k == 0 and self._feed_lifted:
+                if k == 0 and self.feed_lifted:
                     # fresh feed plus recycles: the lifted inlet stream of the mill unit
                     start = L.lifted.index("mill_feed", ci, 0)
                     inflow = z[start:start + L.n]
@@ -72,16 +72,14 @@ class MillBalance:
                 bal.b.append(b)
             tw = self._water_rate(agg, k, k_segment * hold_factor if k < K - 1 else None)
             if k == 0:
-                w_in = z[L.lifted.slice("mill_feed_water")] if self._feed_lifted else \
+                w_in = z[L.lifted.slice("mill_feed_water")] if self.feed_lifted else \
                     u[L.inputs.slice("water")]
             else:
                 w_in = bal.tw[-1] * agg.water[k - 1]
             bal.xdot_water[k] = w_in - tw * agg.water[k]
             bal.tw.append(tw)
         bal.xdot = ca.vertcat(*[bal.xdot_hold[ci][k] for ci in range(C) for k in range(K)],
-                              *bal.xdot_water,
-                              self._circuit.sump_balances(x, z) if self.is_circuit else ca.SX(0, 1),
-                              *[t.xdot for t in getattr(agg, "mill_unit_terms", ())])
+                              *bal.xdot_water)
         assert bal.xdot.numel() == L.state.size
         return bal
 

@@ -1,7 +1,7 @@
 """The model's checks in the mill's terms: parameter combinations, the appearance functions'
 domain at a state, the power model's filling domain, and what a row of the residual is.
 
-A mixin of :class:`gtmms_casadi.mill.MillModel` (reading its configuration, layout and
+A mixin of :class:`gtmms_casadi.gtmms_mill_model.GtmmsMillModel` (reading its configuration, layout and
 symbols).
 """
 
@@ -23,10 +23,6 @@ class MillChecks:
         grate classification).
         """
         v = self.parameters.as_dict(p)
-        if self.is_circuit:
-            self._check_unit_parameters(v)
-            for j, m in enumerate(self.mill_units):
-                m.check_parameters(self.unit_parameter_vector(j, p))
         if "discharge.xm_mm" in v and v["discharge.xm_mm"] >= v["discharge.xg_mm"]:
             raise InputError(f"discharge.xm_mm ({v['discharge.xm_mm']} mm) must be below "
                              f"discharge.xg_mm ({v['discharge.xg_mm']} mm)")
@@ -52,16 +48,6 @@ class MillChecks:
         The 4D function's m has a denominator that must stay positive; with symbolic
         energies the model cannot check it while building, so solvers check their answer.
         """
-        if self.is_circuit:
-            from .units.flowsheet import check_units_numerically
-
-            check_units_numerically(self.flowsheet, self.sizes, self.evaluate_outputs(x, u, p),
-                                    self.unit_parameter_values(p))
-            L = self.layout
-            for j, m in enumerate(self.mill_units):
-                m.check_domain(np.asarray(x, dtype=float)[L.state.slice(f"unit:{m.name}")],
-                               self.unit_parameter_vector(j, p),
-                               float(L.inputs.get(u, "unit_speed")[j]))
         margin = np.array(self.domain_margins(x, u, p).full()).ravel()
         bad = np.flatnonzero(~(margin > 0.0))
         if bad.size:
@@ -84,21 +70,6 @@ class MillChecks:
                 c, k, i = np.unravel_index(row - hold.start, hold.shape)
                 return (f"{what} of {self.components[c]} in segment {k + 1}, size class "
                         f"{i + 1} ({self._class_label(i)})")
-            if "sump_solids" in L.state:
-                b = L.state.blocks["sump_solids"]
-                if b.start <= row < b.start + b.size:
-                    j, c, i = np.unravel_index(row - b.start, b.shape)
-                    return (f"{'content' if variable else 'balance'} of sump "
-                            f"{self.flowsheet.sumps[j]!r}, {self.components[c]}, size class "
-                            f"{i + 1} ({self._class_label(i)})")
-                b = L.state.blocks["sump_water"]
-                if b.start <= row < b.start + b.size:
-                    return (f"water {'content' if variable else 'balance'} of sump "
-                            f"{self.flowsheet.sumps[row - b.start]!r}")
-            for m in self.mill_units:
-                b = L.state.blocks[f"unit:{m.name}"]
-                if b.start <= row < b.start + b.size:
-                    return m.describe(row - b.start, variable)
             k = row - L.state.blocks["water"].start
             return f"water {'hold-up' if variable else 'balance'} of segment {k + 1}"
         j = row - nx
@@ -124,13 +95,6 @@ class MillChecks:
                             f"({self._class_label(idx[1])})")
                 if name == "mill_feed_water":
                     return "lifted mill feed stream, water"
-                if name == "sump_feed":
-                    return (f"lifted feed stream of sump {self.flowsheet.sumps[idx[0]]!r}, "
-                            f"{self.components[idx[1]]}, size class {idx[2] + 1}")
-                if name == "sump_feed_water":
-                    return f"lifted feed stream of sump {self.flowsheet.sumps[idx[0]]!r}, water"
-                if name.startswith("unit:"):
-                    return f"lifted variable {idx[0] + 1} of mill unit {name[5:]!r}"
         return f"row {row}"
 
     def _class_label(self, i: int) -> str:

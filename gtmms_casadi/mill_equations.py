@@ -3,10 +3,10 @@ component volumes, power-absorption normalisers, the charge, its power density a
 discharge rate, with their closed forms; the mill's discharge and fresh feed streams.  The
 population balance that reads them is :mod:`gtmms_casadi.mill_balance`.
 
-:class:`MillEquations` holds the steps that :class:`gtmms_casadi.mill.MillModel` builds its
+:class:`MillEquations` holds the steps that :class:`gtmms_casadi.gtmms_mill_model.GtmmsMillModel` builds its
 DAE from (the lifted aggregates and their closed form); a mixin of the model, reading its configuration, layout, sizes, power model
-and appearance functions.  The circuit around the mill (its streams, the other mills) is
-:mod:`gtmms_casadi.flowsheet_model`.
+and appearance functions.  The circuit around the mill (its streams, the other units) is
+:mod:`gtmms_casadi.flowsheet_model`'s.
 """
 
 from __future__ import annotations
@@ -80,40 +80,15 @@ class MillEquations:
         z_linear = ca.vertcat(*linear_part, 0.0, 0.0,
                               ca.SX.zeros(L.lifted.size - len(linear_part) - 2))
         a.g = ca.vertcat(*linear_part, ca.substitute(a.power_density, z, z_linear), a.d_max)
-        if self.is_circuit:
-            self._mill_unit_terms(a, x, z, u)
-            self._circuit_streams(a, x, u)
-            a.g_z = ca.vertcat(a.g_z, a.unit_inlets_z, *a.mill_units_g_z)
-            a.g = ca.vertcat(a.g, a.unit_inlets, *a.mill_units_g)
-        elif self.as_unit:
-            # the feed rows are the circuit's to define: alg = z - z here (see mill_units)
+        if self.feed_lifted:
+            # the feed rows are the flowsheet's to define: alg = z - z here (the flowsheet
+            # model replaces them by its streams, gtmms_casadi.flowsheet_model)
             feed = z[L.lifted.slice("mill_feed")]
             water = z[L.lifted.slice("mill_feed_water")]
             a.g_z = ca.vertcat(a.g_z, feed, water)
             a.g = ca.vertcat(a.g, ca.SX.zeros(feed.numel() + 1))
         assert a.g.numel() == L.lifted.size
         return a
-
-    def _discharge_stream(self, a):
-        """The mill unit's outlet in the lifted discharge rate
-        (:func:`gtmms_casadi.units.gtmms_mill.discharge_stream`)."""
-        from .units.gtmms_mill import discharge_stream
-
-        K, C = self.layout.K, self.layout.C
-        t_last = self._passage_rate(a, K - 1, None)
-        return discharge_stream(self.components, self.sizes, [t_last] * C,
-                                self._water_rate(a, K - 1, None),
-                                [a.hold[ci][K - 1] for ci in range(C)], a.water[K - 1])
-
-    def _fresh_feed_stream(self, u):
-        """The circuit feed at the inputs (:func:`gtmms_casadi.units.gtmms_mill.
-        fresh_feed_stream`)."""
-        from .units.gtmms_mill import fresh_feed_stream
-
-        L = self.layout
-        return fresh_feed_stream(self.components, self.sizes, u[L.inputs.slice("feed_rate")],
-                                 u[L.inputs.slice("blend")], self.feed_retained,
-                                 u[L.inputs.slice("water")])
 
     def _charge_and_power(self, a, speed) -> None:
         """Filling, charge density, slurry pool and net power (kW) in the lifted totals; sets

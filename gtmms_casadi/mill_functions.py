@@ -1,7 +1,7 @@
 """The model's CasADi Functions built from its equations: ``outputs``, ``rate_terms``,
 ``domain_margins`` and the DAE's Jacobian assembled from the rate terms (``dae_jacobian``).
 
-A mixin of :class:`gtmms_casadi.mill.MillModel` (reading its configuration, layout and
+A mixin of :class:`gtmms_casadi.gtmms_mill_model.GtmmsMillModel` (reading its configuration, layout and
 symbols).
 """
 
@@ -19,26 +19,14 @@ class MillFunctions:
         hold, water = agg.hold, agg.water
         product = ca.horzcat(*[bal.t[(K - 1) * C + ci] * hold[ci][K - 1] for ci in range(C)]).T
         water_out = bal.tw[-1] * water[K - 1]
-        if self.as_unit:
-            # the unit's outlet in z (the circuit closes it with the unit's own aggregates)
+        if self.feed_lifted:
+            # the unit's outlet in z (the flowsheet closes it with the unit's own aggregates)
             self.unit_discharge = ca.Function("unit_discharge", [x, agg.z_sym, u, p],
                                               [product, water_out], ["x", "z", "u", "p"],
                                               ["solids", "water"])
-        circuit = {}
-        if self.is_circuit:
-            product, water_out, circuit = self._circuit.outputs(agg.streams, x,
-                                                               agg.torn_computed, agg.closed)
-        if self.mill_units:
-            circuit.update(self._mill_outputs(agg, x))
         holdup_ck = ca.vertcat(*[ca.horzcat(*[ca.sum1(hold[ci][k]) for k in range(K)])
                                  for ci in range(C)])
-        passing = [self.sizes.passing_from_retained(product[ci, :].T
-                                                    + 1e-12 * self.feed_retained[ci])
-                   for ci in range(C)]
-        passing.append(self.sizes.passing_from_retained(
-            ca.sum1(product).T + 1e-12 * self._nominal_feed()))
-        passing_m = ca.horzcat(*passing).T  # (C+1, n)
-        p80 = ca.vertcat(*[self.size_at_passing(passing_m[j, :].T, 0.8) for j in range(C + 1)])
+        passing_m, p80 = self.product_passing(product)
         seg_phi = [r[0] for r in self._segment_records]
         seg_split = [r[1] for r in self._segment_records]
         seg_adjust = [r[2] for r in self._segment_records]
@@ -59,24 +47,10 @@ class MillFunctions:
             "adjustment_factor": ca.horzcat(*seg_adjust),
             "discharge_rate_per_h": agg.d_max,
             "pool_volume_m3": agg.pool_volume,
-            **circuit,
         }
-        if self.mill_units:
-            # the circuit's own outputs first, then the mills' (the dict order is the Function's)
-            mills = {k: out_exprs.pop(k) for k in list(out_exprs) if k.startswith("mill_")}
-            out_exprs.update(mills)
         self._domain_function(x, u, p, e_dem, seg_adjust, sub)
         self.output_names = list(out_exprs)
-        #: shape class of each output: scalar, vector (rows) or matrix (rows x columns)
-        self.output_kinds = {
-            name: ("matrix" if name in ("product_tph", "passing", "holdup_t",
-                                        "volumetric_fraction", "energy_split",
-                                        "adjustment_factor", "stream_solids_tph",
-                                        "torn_computed")
-                   else "vector" if name in ("p80_mm", "water_t", "stream_water_tph",
-                                             "sump_volume_m3") or name.startswith("mill_")
-                   else "scalar")
-            for name in self.output_names}
+        self.output_kinds = output_kinds(self.output_names)
         self.outputs = ca.Function("outputs", [x, u, p], [sub(e) for e in out_exprs.values()],
                                    ["x", "u", "p"], self.output_names)
         self.rate_terms = ca.Function(
@@ -84,6 +58,20 @@ class MillFunctions:
             [sub(ca.horzcat(*bal.s)), sub(ca.horzcat(*bal.t)),   # n x (K*C), column k*C + c
              sub(ca.horzcat(*bal.b)), sub(ca.vertcat(*bal.tw))],  # n x (K*C*n)
             ["x", "u", "p"], ["s", "t", "b", "tw"])
+
+    def product_passing(self, product):
+        """Cumulative passing (fraction, (C + 1) x n: each component, then the blend) and P80
+        (mm, C + 1) of a product stream (C x n, t/h); a 1e-12 t/h of the feed's distribution
+        keeps an empty stream's curve defined."""
+        C = self.layout.C
+        passing = [self.sizes.passing_from_retained(product[ci, :].T
+                                                    + 1e-12 * self.feed_retained[ci])
+                   for ci in range(C)]
+        passing.append(self.sizes.passing_from_retained(
+            ca.sum1(product).T + 1e-12 * self._nominal_feed()))
+        passing_m = ca.horzcat(*passing).T  # (C+1, n)
+        p80 = ca.vertcat(*[self.size_at_passing(passing_m[j, :].T, 0.8) for j in range(C + 1)])
+        return passing_m, p80
 
     def _domain_function(self, x, u, p, e_dem, seg_adjust, sub) -> None:
         """Quantities that must stay > 0 for the appearance functions to be in their domain
@@ -117,11 +105,29 @@ class MillFunctions:
         none.  The z, u, p dependence is few columns and goes through AD.
         """
         if self._dae_jacobian is None:
-            self._dae_jacobian = self._build_dae_jacobian()
+            sym = self._sym
+            x, z, u, p = sym["x"], sym["z"], sym["u"], sym["p"]
+            self._dae_jacobian = ca.Function(
+                "dae_jacobian", [x, z, u, p],
+                [self._assembled_xdot_x(), ca.jacobian(sym["xdot"], z),
+                 ca.jacobian(sym["alg"], x), ca.jacobian(sym["alg"], z)],
+                ["x", "z", "u", "p"], ["xdot_x", "xdot_z", "alg_x", "alg_z"])
         return self._dae_jacobian
 
-    def _build_dae_jacobian(self) -> ca.Function:
-        L, bal, sym = self.layout, self._balance_terms, self._sym
+    @property
+    def state_jacobian(self) -> ca.Function:
+        """d xdot / dx alone, (x, z, u, p) -> xdot_x (built on first use): the block of this
+        mill in a flowsheet's Jacobian (:class:`gtmms_casadi.flowsheet_model.FlowsheetModel`)."""
+        if self._state_jacobian is None:
+            sym = self._sym
+            self._state_jacobian = ca.Function(
+                "state_jacobian", [sym["x"], sym["z"], sym["u"], sym["p"]],
+                [self._assembled_xdot_x()], ["x", "z", "u", "p"], ["xdot_x"])
+        return self._state_jacobian
+
+    def _assembled_xdot_x(self):
+        """d xdot / dx from the rate terms (see :attr:`dae_jacobian`)."""
+        L, bal = self.layout, self._balance_terms
         C, K = L.C, L.K
         nb = C * K
         blocks = [[None] * (nb + 1) for _ in range(nb + 1)]
@@ -144,17 +150,18 @@ class MillFunctions:
             for c in range(nb + 1):
                 if blocks[r][c] is None:
                     blocks[r][c] = ca.SX(sizes[r], sizes[c])
-        xdot_x = ca.blockcat(blocks)
-        x, z, u, p = sym["x"], sym["z"], sym["u"], sym["p"]
-        n_mill, n_x = L.n_mill_states, L.state.size
-        if self.mill_units:
-            xdot_x = self._block_diagonal_xdot_x(xdot_x)
-        elif n_x > n_mill:
-            # the sumps' balances are linear in their own contents: AD is cheap there
-            xdot_x = ca.vertcat(ca.horzcat(xdot_x, ca.SX(n_mill, n_x - n_mill)),
-                                ca.jacobian(sym["xdot"][n_mill:], x))
-        return ca.Function(
-            "dae_jacobian", [x, z, u, p],
-            [xdot_x, ca.jacobian(sym["xdot"], z), ca.jacobian(sym["alg"], x),
-             ca.jacobian(sym["alg"], z)],
-            ["x", "z", "u", "p"], ["xdot_x", "xdot_z", "alg_x", "alg_z"])
+        return ca.blockcat(blocks)
+
+
+#: Outputs that are matrices (rows x columns) and vectors (rows); the others are scalars.
+MATRIX_OUTPUTS = ("product_tph", "passing", "holdup_t", "volumetric_fraction", "energy_split",
+                  "adjustment_factor", "stream_solids_tph", "torn_computed")
+VECTOR_OUTPUTS = ("p80_mm", "water_t", "stream_water_tph", "sump_volume_m3")
+
+
+def output_kinds(names) -> dict:
+    """Shape class of each output by name: "scalar", "vector" (rows; every ``mill_*``
+    output, one row per mill) or "matrix" (rows x columns)."""
+    return {name: ("matrix" if name in MATRIX_OUTPUTS
+                   else "vector" if name in VECTOR_OUTPUTS or name.startswith("mill_")
+                   else "scalar") for name in names}

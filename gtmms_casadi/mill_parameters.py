@@ -1,7 +1,7 @@
 """The model's parameters: the config values that calibration, sensitivities and sweeps vary,
 registered as CasADi symbols named by their key path, and the appearance functions on them.
 
-A mixin of :class:`gtmms_casadi.mill.MillModel` (reading its configuration, layout and
+A mixin of :class:`gtmms_casadi.gtmms_mill_model.GtmmsMillModel` (reading its configuration, layout and
 symbols).
 """
 
@@ -51,10 +51,6 @@ class MillParameters:
             par.flow_scale = P.add("discharge.flow_scale", dc["flow_scale"], "-",
                                    "multiplier of the Morrell-Stephenson slurry discharge",
                                    lower=1e-6)
-        if self.is_circuit:
-            self._register_unit_parameters()
-        #: symbols of each other mill's parameters (in its own model's order)
-        self._unit_p = [m.register(P) for m in self.mill_units]
         self.appearance = {}
         for c in self.components:
             try:

@@ -1,24 +1,26 @@
-"""The mills of a circuit other than the configuration's own: units with states of their own.
+"""The mills of a circuit as units with states of their own.
 
-A circuit (``[flowsheet]``) may hold any number of mills.  One unit of kind ``gtmms_mill`` is
-the configuration's own mill (its sections at the top level of the circuit file, the blocks
-``holdup``, ``water`` and the mill's lifted totals of :class:`gtmms_casadi.layout.MillLayout`,
-unchanged from a one-mill circuit); every other mill is one object of this module:
+A circuit (``[flowsheet]``) may hold any number of mills, each one object of this module:
 
-* :class:`GtmmsMillUnit`: a mill of the GTMMS structure with its own definition (a mill TOML
-  file or an inline table: its own components' parameters, grid, DEM energy table, power
-  model and parameters), its equations those of a :class:`~gtmms_casadi.mill.MillModel`
-  built from that definition as a unit (its feed a lifted stream);
+* :class:`GtmmsMillUnit`: a mill of the GTMMS structure, its equations those of a
+  :class:`~gtmms_casadi.gtmms_mill_model.GtmmsMillModel` fed by a lifted stream.  The first
+  mill of a circuit is the configuration's own (its sections at the top level of the circuit
+  file; its blocks are ``holdup``, ``water`` and the mill's lifted totals of
+  :class:`gtmms_casadi.layout.MillLayout`, first in x and z, its parameters named by their
+  key paths without a prefix, its speed the input ``speed``); every other one has its own
+  definition (a mill TOML file or an inline table: its own components' parameters, grid,
+  DEM energy table, power model and parameters);
 * :class:`PerfectMixingMillUnit`: Whiten's perfect-mixing ball mill
   (:mod:`gtmms_casadi.units.ball_mill_perfect_mixing`).
 
-Each gives the circuit model (:class:`~gtmms_casadi.mill.MillModel`) the same things: its
-state block ``unit:<name>`` in x and lifted block ``unit:<name>`` in z (its own lifted
-variables, then its inlet stream, C n solids and the water, last), its parameters (named
-``flowsheet.units.<name>.<key path in its definition>``), and :meth:`terms`: its balance
-xdot, the definitions of its lifted variables (in z as the DAE states them, in closed form of
-x), its outlet stream and its outputs (power, filling, hold-up).  Its speed is the input
-``unit_speed`` (one entry per unit, fraction of critical).
+Each gives the flowsheet model (:class:`~gtmms_casadi.flowsheet_model.FlowsheetModel`) the
+same things: its state block and lifted block (its own lifted variables, then its inlet
+stream, C n solids and the water, last; ``unit:<name>`` for the mills after the first), its
+parameters (named ``flowsheet.units.<name>.<key path in its definition>``), and
+:meth:`terms`: its balance xdot, the definitions of its lifted variables (in z as the DAE
+states them, in closed form of x), its outlet stream and its outputs (power, filling,
+hold-up).  The speed of a mill after the first is the input ``unit_speed`` (one entry per
+unit, fraction of critical).
 
 Units: mass t, flow t/h, power kW.
 """
@@ -31,6 +33,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import InputError
+from .gtmms_mill_model import GtmmsMillModel
 from .units import ball_mill_perfect_mixing as pm
 from .units.crusher import broadbent_callcott_matrix
 from .units.stream import Stream
@@ -44,8 +47,8 @@ def unit_parameter_prefix(name: str) -> str:
 class GtmmsMillUnit:
     """A GTMMS mill with its own definition, as a unit of a circuit.
 
-    ``model`` is the :class:`~gtmms_casadi.mill.MillModel` of the unit's definition built
-    with ``as_unit=True``: its lifted vector ends with its feed stream (``mill_feed``,
+    ``model`` is the :class:`~gtmms_casadi.gtmms_mill_model.GtmmsMillModel` of the unit's
+    definition built with ``feed_lifted=True``: its lifted vector ends with its feed stream (``mill_feed``,
     ``mill_feed_water``), which the circuit defines; its Functions are evaluated on the
     circuit's symbols (inlined, so the circuit's Jacobian keeps their sparsity)."""
 
@@ -83,7 +86,7 @@ class GtmmsMillUnit:
         xdot, alg = m.dae(x, z, u, p)
         g = m.aggregates(x, u, p)
         n_int = self.n_z - self.n_inlet
-        g_z = z[:n_int] - alg[:n_int]
+        g_z = m.lifted_definitions(x, z, u, p)[:n_int]
         solids, water = m.unit_discharge(x, z, u, p)
         solids_c, water_c = m.unit_discharge(x, g, u, p)
         out = m.outputs(x=x, u=u, p=p)
@@ -95,7 +98,7 @@ class GtmmsMillUnit:
 
     def xdot_x(self, x, z, speed, p):
         """d xdot / d x of the unit (its model's assembled Jacobian)."""
-        return self.model.dae_jacobian(x, z, self.local_inputs(speed), p)[0]
+        return self.model.state_jacobian(x, z, self.local_inputs(speed), p)
 
     def initial_state(self) -> np.ndarray:
         return self.model.initial_state()
@@ -224,10 +227,8 @@ def _stream(model, solids, water) -> Stream:
                   tuple(solids[c, :].T for c in range(C)), water)
 
 
-def build_mill_units(assembly, sizes, model_factory) -> list:
-    """The circuit's mills other than the configuration's own, in declaration order:
-    ``model_factory(config)`` builds a GTMMS unit's model (``MillModel(config,
-    as_unit=True)``)."""
+def build_mill_units(assembly, sizes) -> list:
+    """The circuit's mills other than the configuration's own, in declaration order."""
     out = []
     for name in assembly.mill_units:
         node = assembly.graph.units[name]
@@ -235,5 +236,6 @@ def build_mill_units(assembly, sizes, model_factory) -> list:
             out.append(PerfectMixingMillUnit(name, node.parameters, assembly.components,
                                              assembly.densities, sizes))
         else:
-            out.append(GtmmsMillUnit(name, model_factory(node.parameters["config"])))
+            out.append(GtmmsMillUnit(name, GtmmsMillModel(node.parameters["config"],
+                                                          feed_lifted=True)))
     return out

@@ -82,10 +82,12 @@ def test_no_import_cycles():
     assert not cycles, "import cycles: " + " | ".join(described)
 
 
-def test_the_check_sees_a_deferred_import():
+def test_the_check_sees_a_deferred_import(tmp_path):
     # the analysis must find an import inside a function (the kind that hid the old cycles)
     mods = _modules()
-    deps = _imports("gtmms_casadi.mill", mods["gtmms_casadi.mill"], mods)
+    path = tmp_path / "deferred.py"
+    path.write_text("def f():\n    from .units.flowsheet import FlowsheetAssembly\n")
+    deps = _imports("gtmms_casadi.deferred", path, mods)
     assert "gtmms_casadi.units.flowsheet" in deps
     assert _cycles({"a": {"b"}, "b": {"a"}, "c": set()}) == [["a", "b"]]
 
