@@ -126,7 +126,25 @@ def test_sweep_refuses_an_unknown_key_of_a_mill_unit(tmp_path, capsys):
                  "--workers", "1"]) == 2
     err = capsys.readouterr().err
     assert "flowsheet.units.ball_mill.rd_per_h.7" in err
-    assert "flowsheet.units.ball_mill.rd_per_h.1" in err
+    # every key of that unit a sweep can vary is listed
+    assert "unit 'ball_mill' has the parameters flowsheet.units.ball_mill.rd_per_h.0" in err
+    assert "flowsheet.units.ball_mill.residence_min and the numbers" in err
+    assert "flowsheet.units.ball_mill.diameter_m" in err
+
+
+def test_sweep_keys_reach_into_a_mill_file():
+    """A number of a mill defined in its own file is a sweep key by the name its parameters
+    have (``flowsheet.units.pebble_mill.mill.ball_filling``: a structural key, the model
+    rebuilt); before, only the mill file's model parameters were keys."""
+    from gtmms_casadi.sweep.keys import config_leaves
+
+    cfg = load_config(ROOT / "examples" / "lkab_ag_pebble_circuit.toml")
+    leaves = config_leaves(cfg)
+    assert leaves["flowsheet.units.pebble_mill.mill.ball_filling"] == 0.0
+    assert "flowsheet.units.pebble_mill.breakage.efficiency" in leaves
+    assert "flowsheet.units.pebble_mill.config" not in leaves
+    inner = cfg.with_values({"flowsheet.units.pebble_mill.mill.ball_filling": 0.04})
+    assert inner.flowsheet.units["pebble_mill"].parameters["config"].mill.ball_filling == 0.04
 
 
 # ----------------------------------------------------------------------------- reconcile

@@ -124,6 +124,31 @@ def numeric_leaves(raw: dict, prefix: str = "") -> dict:
     return out
 
 
+def config_leaves(cfg) -> dict:
+    """{key path: value} of every number (and list of numbers) of a configuration, the
+    definitions of a circuit's other mills included by the names their parameters have
+    (``flowsheet.units.<unit>.<key path in its definition>``: an inline ``config`` table's
+    keys without ``config``, a mill file's keys as if inline), which
+    :meth:`MillConfig.with_values` sets."""
+    import tomllib
+    from pathlib import Path
+
+    from ..config_reader import read_text_file
+
+    leaves = numeric_leaves(cfg.raw)
+    units = cfg.raw.get("flowsheet", {}).get("units", {})
+    for name, unit in units.items():
+        ref = unit.get("config") if isinstance(unit, dict) else None
+        if isinstance(ref, str):
+            path = Path(ref) if Path(ref).is_absolute() else Path(cfg.source).parent / ref
+            ref = tomllib.loads(read_text_file(path, "mill file"))
+        if isinstance(ref, dict):
+            prefix = f"flowsheet.units.{name}"
+            leaves = {k: v for k, v in leaves.items() if not k.startswith(prefix + ".config.")}
+            leaves.update(numeric_leaves(ref, prefix))
+    return leaves
+
+
 def _is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
@@ -132,7 +157,7 @@ def resolve_keys(spec: SweepSpec, model) -> ScenarioMap:
     """Every varied key path checked against the config of ``model`` and given its role
     (module docstring); :class:`ConfigError` at the sweep's ``vary[i]`` otherwise."""
     cfg = model.config
-    leaves = numeric_leaves(cfg.raw)
+    leaves = config_leaves(cfg)
     params = model.parameters
     inputs = {**INPUT_KEYS, **{f"feed.blend.{c}": "blend" for c in model.components}}
     roles = {}
@@ -183,7 +208,24 @@ def _unknown_key_message(key, raw, leaves, params, inputs) -> str:
     near = difflib.get_close_matches(key, candidates, n=NEAR_MATCHES, cutoff=0.6)
     hint = (f"; did you mean {', '.join(near)}?" if near else
             f"; the config's numeric keys include {', '.join(candidates[:8])}, ...")
-    return f"no such key in the config: {key}{hint}"
+    return f"no such key in the config: {key}{hint}{_unit_keys(key, raw, leaves, params)}"
+
+
+def _unit_keys(key: str, raw: dict, leaves, params) -> str:
+    """Under ``flowsheet.units.<unit>.`` of a unit the circuit has: every key of that unit a
+    sweep can vary (its parameters, then its other numbers), so that a mistyped key of a
+    secondary mill or classifier is told what there is."""
+    parts = key.split(".")
+    units = raw.get("flowsheet", {}).get("units", {}) if isinstance(raw, dict) else {}
+    if len(parts) < 4 or parts[:2] != ["flowsheet", "units"] or parts[2] not in units:
+        return ""
+    head = ".".join(parts[:3]) + "."
+    own = [n for n in params.names if n.startswith(head)]
+    other = [k for k in sorted(leaves) if k.startswith(head) and k not in own]
+    if not own and not other:
+        return f"; unit {parts[2]!r} has no number a sweep can vary"
+    return (f"; unit {parts[2]!r} has the parameters {', '.join(own) or 'none'}"
+            + (f" and the numbers {', '.join(other)}" if other else ""))
 
 
 # ----------------------------------------------------------------------------- domain
