@@ -6,9 +6,11 @@ Prints, per configuration:
 
 * build times (symbolic model, IPOPT steady-state NLP, IDAS simulator) and the Jacobian
   non-zeros of the lifted DAE (what IDAS and IPOPT factorise) vs the substituted ODE;
-* the direct steady state (IPOPT, cold start, guess included) vs time stepping from an
-  empty mill (``Simulator.run``, one call over a 0.5 h output grid) until the balance
-  residual max|dx/dt| / feed is as small, and the ratio;
+* the direct steady state, Newton (the default path) and IPOPT alone (``method="ipopt"``),
+  cold start (guess included) and warm start (+2 % feed), vs time stepping from an empty
+  mill (``Simulator.run``, one call over a 0.5 h output grid) until the balance residual
+  max|dx/dt| / feed is as small, all timed alternately, wall and CPU (process) time, and
+  the ratios;
 * simulation: ``Simulator.run`` (IDAS on the lifted DAE, exact sparse Jacobian) vs scipy
   ``solve_ivp(method="BDF")`` with a finite-difference Jacobian on the same right-hand side
   (``model.ode``, evaluated by CasADi), on (a) the 6 h start-up from an empty mill and (b) a
@@ -94,33 +96,76 @@ def jacobian_nonzeros(model) -> tuple[int, int]:
 
 
 # ----------------------------------------------------------------- steady state
+def timed_cpu(fn):
+    """(wall s, CPU s) of one call: the process time is less sensitive to other processes
+    on a shared machine than the wall time."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - t0, time.process_time() - c0
+
+
+def alternate_cpu(fns: dict, reps: int) -> dict:
+    """{name: (wall times, CPU times)} of each callable, run A B A B ... reps times each."""
+    times = {name: ([], []) for name in fns}
+    for _ in range(reps):
+        for name, fn in fns.items():
+            wall, cpu = timed_cpu(fn)
+            times[name][0].append(wall)
+            times[name][1].append(cpu)
+    return times
+
+
+def stat_ms(ts) -> str:
+    return f"median {1e3 * statistics.median(ts):.1f} ms (min {1e3 * min(ts):.1f})"
+
+
 def bench_steady(model, solver, sim, u, p, reps):
-    ss, t_direct = timed(solver.solve, u, p)
-    print(f"direct steady state: {t_direct:.3f} s, {ss.iterations} IPOPT iterations, "
-          f"residual {residual(model, ss.x, u, p):.1e}, power {ss.power_kw:.0f} kW, "
-          f"J {ss.filling:.3f}")
-    warm, t_warm = timed(solver.solve, model.inputs(feed_rate=1.02 * ss.feed_rate_tph), p, ss)
-    print(f"warm start at +2 % feed: {t_warm:.3f} s, {warm.iterations} iterations")
+    """The Newton path (the default) and IPOPT alone (method="ipopt"), cold (guess
+    included) and warm (+2 % feed from the steady state), timed alternately with time
+    stepping from an empty mill to the same residual; wall and CPU time."""
+    ipopt = SteadyStateSolver(model, method="ipopt")
+    ss = solver.solve(u, p)
+    ref = ipopt.solve(u, p)
+    diff = np.max(np.abs(np.concatenate([ss.x, ss.z]) - np.concatenate([ref.x, ref.z]))
+                  / np.maximum(np.abs(np.concatenate([ref.x, ref.z])), 1e-6 * ss.feed_rate_tph))
+    print(f"direct steady state: newton {ss.iterations} iterations ({ss.method}), residual "
+          f"{residual(model, ss.x, u, p):.1e}; IPOPT {ref.iterations} iterations, residual "
+          f"{residual(model, ref.x, u, p):.1e}; largest relative difference {diff:.1e}; power "
+          f"{ss.power_kw:.0f} kW, J {ss.filling:.3f}")
+    u_warm = model.inputs(feed_rate=1.02 * ss.feed_rate_tph)
+    warm = solver.solve(u_warm, p, ss)
+    print(f"warm start at +2 % feed: newton {warm.iterations} iterations ({warm.method})")
     # how long the mill must run from empty to reach the residual (0.5 h checks)
     scan = sim.run(np.arange(0.0, 300.25, 0.5), inputs=u, p=p)
     res = np.array([residual(model, x, u, p) for x in scan.x])
     hit = np.flatnonzero(res <= RESIDUAL_TARGET)
-    if hit.size == 0:
+    grid = scan.t_h[:hit[0] + 1] if hit.size else None
+    fns = {"newton cold": lambda: solver.solve(u, p),
+           "ipopt cold": lambda: ipopt.solve(u, p),
+           "newton warm": lambda: solver.solve(u_warm, p, ss),
+           "ipopt warm": lambda: ipopt.solve(u_warm, p, ref)}
+    if grid is not None:
+        fns["stepping"] = lambda: sim.run(grid, inputs=u, p=p)
+    times = alternate_cpu(fns, reps)
+    for name, (wall, cpu) in times.items():
+        print(f"  alternating x{reps}: {name}: wall {stat_ms(wall)}, CPU {stat_ms(cpu)}")
+    for kind in ("cold", "warm"):
+        print(f"RATIO IPOPT / newton, {kind}: wall "
+              f"{ratio(times[f'ipopt {kind}'][0], times[f'newton {kind}'][0]):.1f}x, CPU "
+              f"{ratio(times[f'ipopt {kind}'][1], times[f'newton {kind}'][1]):.1f}x")
+    if grid is None:
         print(f"time stepping: residual {RESIDUAL_TARGET:g} not reached in 300 h "
               f"(best {res.min():.1e}); not reached")
         return ss
-    grid = scan.t_h[:hit[0] + 1]
     run = sim.run(grid, inputs=u, p=p)
-    times = alternate({"direct": lambda: solver.solve(u, p),
-                       "stepping": lambda: sim.run(grid, inputs=u, p=p)}, reps)
     dist = np.max(np.abs(run.final_state - ss.x)) / np.max(ss.x)
     print(f"time stepping from empty to residual {residual(model, run.final_state, u, p):.1e}"
-          f" ({grid[-1]:.1f} simulated h, {grid.size} outputs): end state vs IPOPT "
-          f"{dist:.1e}")
-    print(f"  alternating x{reps}: direct {stat(times['direct'])}; "
-          f"stepping {stat(times['stepping'])}")
-    print(f"RATIO time stepping / direct steady state: "
-          f"{ratio(times['stepping'], times['direct']):.1f}x")
+          f" ({grid[-1]:.1f} simulated h, {grid.size} outputs): end state vs the steady "
+          f"state {dist:.1e}")
+    for name in ("newton cold", "ipopt cold"):
+        print(f"RATIO time stepping / direct steady state ({name}): wall "
+              f"{ratio(times['stepping'][0], times[name][0]):.1f}x, CPU "
+              f"{ratio(times['stepping'][1], times[name][1]):.1f}x")
     return ss
 
 
@@ -253,7 +298,7 @@ def bench(path: str, reps: int, jit: bool):
           f"{L.lifted.size} lifted variables, {len(model.parameters)} parameters")
     solver, t_nlp = timed(SteadyStateSolver, model)
     sim, t_sim = timed(Simulator, model)
-    print(f"build: model {t_model:.2f} s, IPOPT steady-state NLP {t_nlp:.2f} s, "
+    print(f"build: model {t_model:.2f} s, steady-state solver (Newton) {t_nlp:.2f} s, "
           f"IDAS simulator {t_sim:.2f} s (no substituted-ODE Jacobian built)")
     nnz_dae, nnz_ode = jacobian_nonzeros(model)
     print(f"Jacobian non-zeros: lifted DAE {nnz_dae} ({L.state.size + L.lifted.size} rows), "

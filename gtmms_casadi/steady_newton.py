@@ -82,6 +82,8 @@ class BufferedFunction:
             self._buf.set_arg(i, memoryview(a))
         for i, r in enumerate(self._res):
             self._buf.set_res(i, memoryview(r))
+        self._shapes = [(fn.sparsity_out(i).size1(), fn.sparsity_out(i).size2(),
+                         fn.sparsity_out(i).is_dense()) for i in range(fn.n_out())]
         self._scatter = {}
 
     def __call__(self, *args) -> list[np.ndarray]:
@@ -92,13 +94,13 @@ class BufferedFunction:
 
     def dense(self, values: np.ndarray, i: int) -> np.ndarray:
         """Output ``i``'s non-zeros ``values`` as a dense (rows, columns) array."""
-        sparsity = self.fn.sparsity_out(i)
-        if sparsity.is_dense():
-            return values.reshape(sparsity.size2(), sparsity.size1()).T
+        n_rows, n_cols, dense = self._shapes[i]
+        if dense:
+            return values.reshape(n_cols, n_rows).T
         if i not in self._scatter:
-            rows, cols = sparsity.get_triplet()
+            rows, cols = self.fn.sparsity_out(i).get_triplet()
             self._scatter[i] = (np.asarray(rows), np.asarray(cols))
-        out = np.zeros((sparsity.size1(), sparsity.size2()))
+        out = np.zeros((n_rows, n_cols))
         rows, cols = self._scatter[i]
         out[rows, cols] = values
         return out

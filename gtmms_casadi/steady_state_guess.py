@@ -182,15 +182,20 @@ def guess_damping(alpha: float) -> float:
 def _segment_sweep(L, r, feed, water_in, new) -> None:
     """One sweep of the cold-start guess into ``new`` (the mill's hold-up and water blocks):
     each segment's linear steady state at the rates ``r`` (module docstring), from the feed
-    ``feed`` (C, n) t/h and ``water_in`` (t/h), segment by segment."""
-    for c in range(L.C):
-        inflow = feed[c]
-        for k in range(L.K):
-            s, t, b = r["s"][c, k], r["t"][c, k], r["b"][c, k]
-            a = np.diag(t + s) - b * s[None, :]
-            hold = _solve_lower(a, inflow)
-            new[L.holdup_slice(c, k)] = hold
-            inflow = t * hold
+    ``feed`` (C, n) t/h and ``water_in`` (t/h), segment by segment, every component at once
+    (the hold-up block of the state is ordered [c, k, i])."""
+    s, t, b = r["s"], r["t"], r["b"]                 # (C, K, n), (C, K, n), (C, K, n, n)
+    a = -b * s[:, :, None, :]
+    diag = np.arange(L.n)
+    a[:, :, diag, diag] += t + s
+    hold = np.zeros((L.C, L.K, L.n))
+    inflow = np.asarray(feed, dtype=float)
+    for k in range(L.K):
+        for c in range(L.C):
+            hold[c, k] = _solve_lower(a[c, k], inflow[c])
+        inflow = t[:, k] * hold[:, k]
+    block = L.state.slice("holdup")
+    new[block] = hold.ravel()
     w_flow = water_in
     for k in range(L.K):
         tw = max(r["tw"][k], 1e-6)
