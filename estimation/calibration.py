@@ -408,6 +408,14 @@ class Calibration:
             raise InputError("--params: choose at least one parameter to fit; the model has "
                              + ", ".join(model.parameters.names))
         for name in params:
+            if name not in model.parameters:
+                from gtmms_casadi.sensitivity import primary_mill_hint
+
+                hint = primary_mill_hint(model, name)
+                if hint:
+                    raise InputError(f"--params: unknown model parameter {name!r}{hint}; "
+                                     f"the model's parameters are: "
+                                     f"{', '.join(model.parameters.names)}")
             model.parameters.index(name)        # raises with the list of names
         if len(set(params)) != len(params):
             raise InputError(f"parameters given twice: {params}")

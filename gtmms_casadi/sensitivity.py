@@ -403,7 +403,8 @@ class SensitivityEngine:
                 out.append(Direction(name, par.unit or "-", "parameter", par.description,
                                      float(p[i]), vec))
             else:
-                raise InputError(f"unknown name {name!r} for a sensitivity; " + self.valid_wrt())
+                raise InputError(f"unknown name {name!r} for a sensitivity"
+                                 f"{primary_mill_hint(m, name)}; " + self.valid_wrt())
         return out
 
     def valid_wrt(self) -> str:
@@ -500,6 +501,21 @@ class SensitivityEngine:
                              "kink: its derivatives are one-sided (use passing_percent."
                              f"{stream}@<size> for a smooth measure)")
         return notes
+
+
+def primary_mill_hint(model, name: str) -> str:
+    """A hint for a name that puts the primary mill under its unit
+    (``flowsheet.units.<primary>.breakage.efficiency``): that mill is the configuration's own
+    sections, so its parameters are the file's own key paths (``breakage.efficiency``); the
+    other mills' are ``flowsheet.units.<unit>.<key path>``.  Empty for any other name."""
+    parts = name.split(".")
+    if not (getattr(model, "is_circuit", False) and len(parts) > 3
+            and parts[:2] == ["flowsheet", "units"] and parts[2] == model.mill_names[0]):
+        return ""
+    rest = ".".join(parts[3:])
+    what = (f"its parameter is {rest!r}" if rest in model.parameters else
+            "its parameters are the file's own key paths (e.g. breakage.efficiency)")
+    return (f"; {parts[2]!r} is the circuit file's own mill (its top-level sections): {what}")
 
 
 def _split(names) -> list[str]:

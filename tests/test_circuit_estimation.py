@@ -182,3 +182,24 @@ def test_reconcile_finds_the_gross_error_planted_in_a_sabc_survey(sabc):
     assert [g["label"] for g in r.gross_errors] == ["cyclone_feed.blend at 0.125 mm"]
     assert r.gross_errors[0]["estimated_error"] == pytest.approx(6.0, abs=1.5)
     assert r.passes_global_test
+
+
+def test_the_primary_mill_under_its_unit_name_is_told_its_key_path(sabc):
+    """``flowsheet.units.sag.breakage.efficiency`` (the file's own mill under its unit name)
+    is refused with the name it has (``breakage.efficiency``), in --params, --sensitivity
+    and a sweep key."""
+    from estimation.calibration import Calibration
+    from gtmms_casadi.sweep.keys import resolve_keys
+    from gtmms_casadi.sweep.spec import parse_sweep
+
+    model, _, ss = sabc
+    name = "flowsheet.units.sag.breakage.efficiency"
+    told = r"'sag' is the circuit file's own mill .*its parameter is 'breakage\.efficiency'"
+    with pytest.raises(InputError, match=told):
+        Calibration(model, [name])
+    with pytest.raises(InputError, match=told):
+        ss.sensitivities(wrt=[name])
+    spec = parse_sweep({"sweep": {"sampling": "grid"}, "job": {"kind": "steady"},
+                        "vary": [{"key": name, "values": [0.9, 1.0]}]}, "s.toml")
+    with pytest.raises(InputError, match=told):
+        resolve_keys(spec, model)

@@ -163,11 +163,11 @@ def resolve_keys(spec: SweepSpec, model) -> ScenarioMap:
     roles = {}
     for v in spec.varied:
         for key in v.keys:
-            roles[key] = _role(key, v, cfg, leaves, params, inputs, spec.job["kind"])
+            roles[key] = _role(key, v, cfg, leaves, params, inputs, spec.job["kind"], model)
     return ScenarioMap(varied=spec.varied, roles=roles)
 
 
-def _role(key, v: Varied, cfg, leaves, params, inputs, job_kind) -> KeyRole:
+def _role(key, v: Varied, cfg, leaves, params, inputs, job_kind, model=None) -> KeyRole:
     where = f"{v.where}.key" if len(v.keys) == 1 else f"{v.where}.keys"
     if key in params:
         role, base = "parameter", leaves.get(key, params[key].default)
@@ -179,7 +179,8 @@ def _role(key, v: Varied, cfg, leaves, params, inputs, job_kind) -> KeyRole:
     elif key in leaves:
         role, base = "structural", leaves[key]
     else:
-        raise ConfigError(where, _unknown_key_message(key, cfg.raw, leaves, params, inputs))
+        raise ConfigError(where, _unknown_key_message(key, cfg.raw, leaves, params, inputs)
+                          + (_primary_hint(key, model) if model is not None else ""))
     if isinstance(base, list) and not v.scale:
         raise ConfigError(where, f"{key} is a list of {len(base)} numbers in the config; set "
                                  f"scale = true to multiply it by the sampled value")
@@ -211,6 +212,12 @@ def _unknown_key_message(key, raw, leaves, params, inputs) -> str:
     return f"no such key in the config: {key}{hint}{_unit_keys(key, raw, leaves, params)}"
 
 
+def _primary_hint(key: str, model) -> str:
+    from ..sensitivity import primary_mill_hint
+
+    return primary_mill_hint(model, key)
+
+
 def _unit_keys(key: str, raw: dict, leaves, params) -> str:
     """Under ``flowsheet.units.<unit>.`` of a unit the circuit has: every key of that unit a
     sweep can vary (its parameters, then its other numbers), so that a mistyped key of a
@@ -219,6 +226,9 @@ def _unit_keys(key: str, raw: dict, leaves, params) -> str:
     units = raw.get("flowsheet", {}).get("units", {}) if isinstance(raw, dict) else {}
     if len(parts) < 4 or parts[:2] != ["flowsheet", "units"] or parts[2] not in units:
         return ""
+    unit = units[parts[2]]
+    if isinstance(unit, dict) and unit.get("kind") == "gtmms_mill" and "config" not in unit:
+        return ""            # the file's own mill: its keys are the top-level ones (the hint)
     head = ".".join(parts[:3]) + "."
     own = [n for n in params.names if n.startswith(head)]
     other = [k for k in sorted(leaves) if k.startswith(head) and k not in own]
