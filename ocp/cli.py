@@ -50,6 +50,27 @@ def _blend_bounds_arg(values: list[str] | None) -> dict:
     return out
 
 
+def _named_args(values: list[str] | None, option: str, parse) -> dict:
+    """Repeated ``[NAME=]VALUE`` options -> {NAME or None: parse(VALUE)}; None stands for the
+    circuit's only unit of the kind (the optimiser resolves it, or refuses naming the units).
+    """
+    out = {}
+    for item in (p.strip() for value in values or [] for p in value.split(",") if p.strip()):
+        name, _, text = item.rpartition("=")
+        key = name.strip() or None
+        if key in out:
+            raise InputError(f"{option}: {key or 'the unnamed value'} given twice")
+        out[key] = parse(text, f"{option} {key}" if key else option)
+    return out
+
+
+def _mill_values(values, option: str, parse):
+    """``--power-max`` / ``--filling-max`` / ``--speed-bounds``: VALUE for the primary mill,
+    NAME=VALUE for any mill of a circuit -> (the primary mill's value or None, {mill: v})."""
+    named = _named_args(values, option, parse)
+    return named.pop(None, None), named
+
+
 def _passing_arg(text: str):
     if "=" not in text:
         raise InputError(f"--passing takes SIZE_MM=PERCENT, got {text!r}")
@@ -93,12 +114,20 @@ def spec_from_args(args):
         product.append(ProductTarget(size, pct, args.product_of))
     if args.product_of and not product:
         raise InputError("--product-of needs --p80-max or --passing")
+    power_max, mill_power = _mill_values(args.power_max, "--power-max", _number)
+    filling_max, mill_filling = _mill_values(args.filling_max, "--filling-max", _number)
+    speed_bounds, mill_speeds = _mill_values(args.speed_bounds, "--speed-bounds", _range_arg)
     return OptimisationSpec(
-        objective=objective, product=tuple(product), power_max_kw=args.power_max,
-        filling_max=0.4 if args.filling_max is None else args.filling_max,
+        objective=objective, product=tuple(product), power_max_kw=power_max,
+        filling_max=0.4 if filling_max is None else filling_max,
         blend_bounds=_blend_bounds_arg(args.blend_bounds),
         feed_bounds_tph=_range_arg(args.feed_bounds, "--feed-bounds", allow_open_high=True),
-        speed_bounds=_range_arg(args.speed_bounds, "--speed-bounds"))
+        speed_bounds=speed_bounds, mill_speed_bounds=mill_speeds,
+        mill_power_max_kw=mill_power, mill_filling_max=mill_filling,
+        crusher_setting_bounds=_named_args(args.crusher_setting, "--crusher-setting",
+                                           _range_arg),
+        screen_cut_bounds=_named_args(args.screen_cut, "--screen-cut", _range_arg),
+        water_bounds=_named_args(args.water_bounds, "--water-bounds", _range_arg))
 
 
 def _default_sweeps(args, spec, model):
@@ -136,7 +165,7 @@ def cmd_optimise(args) -> int:
         raise InputError("--plot needs a trade-off: give --p80-max (or --sweep-p80) or "
                          "--sweep-share / a blend range in --blend-bounds")
     quiet = args.json == "-"
-    opt = ThroughputOptimiser(model)
+    opt = ThroughputOptimiser(model, spec=spec)   # the spec checked before the build
     n_sweep = len(p80_grid or []) + len(share[1] if share else [])
     if n_sweep and not quiet:
         print(f"gtmms: the trade-off runs {n_sweep} more optimisations after the optimum"
@@ -168,9 +197,12 @@ def cmd_optimise(args) -> int:
 def register(subparsers):
     o = subcommand(
         subparsers, "optimise",
-        "blend, feed rate and speed for the most throughput (one IPOPT NLP)",
-        "Maximise throughput over blend fractions, feed rate and mill speed at steady state, "
-        "subject to product size, net power and filling limits. Water addition keeps the "
+        "blend, feed rate, speeds and circuit settings for the most throughput (one IPOPT NLP)",
+        "Maximise throughput (or minimise the circuit's specific energy) over blend fractions, "
+        "feed rate, each mill's speed and a circuit's crusher setting, screen cut and sump "
+        "water at steady state, subject to product size and each mill's net power and "
+        "filling limits; the report names the active limits with their marginal values and "
+        "the bottleneck mill. Fresh feed water keeps the "
         "configured water-to-solids ratio. --plot (and --sweep-*) re-optimise at each point "
         "of a trade-off after the optimum: 9 P80 targets and 7 shares by default.")
     o.add_argument("config", metavar="CONFIG.toml",
@@ -186,16 +218,30 @@ def register(subparsers):
                       help="product %% passing SIZE_MM (mm) >= PERCENT (%%)")
     o.add_argument("--product-of", metavar="NAME",
                    help="apply the product-size limit to one component (default: the blend)")
-    o.add_argument("--power-max", type=float, metavar="KW",
-                   help="net power limit, kW (default: the config's installed power)")
-    o.add_argument("--filling-max", type=float, metavar="F",
-                   help="charge filling limit, fraction of mill volume (default: 0.4)")
+    o.add_argument("--power-max", action="append", metavar="[MILL=]KW",
+                   help="net power limit, kW, of the config's mill, or MILL=KW of any mill "
+                        "of a circuit; repeat per mill (default: each mill's installed power)")
+    o.add_argument("--filling-max", action="append", metavar="[MILL=]F",
+                   help="charge filling limit, fraction of mill volume, of the config's "
+                        "mill, or MILL=F of any GTMMS mill of a circuit (default: 0.4)")
     o.add_argument("--blend-bounds", action="append", metavar="NAME=LO:HI",
                    help="availability of an ore source, mass fraction of the feed; repeat "
                         "per source; the sources not named then range over 0:1 (default: "
                         "the config's blend, fixed)")
-    o.add_argument("--speed-bounds", metavar="LO:HI",
-                   help="mill speed, fraction of critical (default: fixed at the config's)")
+    o.add_argument("--speed-bounds", action="append", metavar="[MILL=]LO:HI",
+                   help="mill speed, fraction of critical, of the config's mill, or "
+                        "MILL=LO:HI of any mill of a circuit; repeat per mill (default: "
+                        "fixed at each mill's configured speed)")
+    o.add_argument("--crusher-setting", action="append", metavar="[UNIT=]LO:HI",
+                   help="a circuit's crusher setting, mm: Whiten's K1 of the crusher_whiten "
+                        "unit, K2 moved with it (K2/K1 kept); UNIT may be left out when the "
+                        "circuit has one crusher (default: the configured K1, fixed)")
+    o.add_argument("--screen-cut", action="append", metavar="[UNIT=]LO:HI",
+                   help="a circuit's screen cut size d50c, mm, of a screen_whiten unit "
+                        "(default: the configured d50c, fixed)")
+    o.add_argument("--water-bounds", action="append", metavar="[UNIT=]LO:HI",
+                   help="water added at a circuit's sump or mixer, t/h (the cyclone feed "
+                        "water; default: the configured addition, fixed)")
     o.add_argument("--feed-bounds", metavar="LO:HI",
                    help="fresh feed, t/h; HI may be empty (default: 10 %% of the config's "
                         "rate, unbounded above)")

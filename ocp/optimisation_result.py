@@ -34,6 +34,9 @@ class ConstraintReport:
     multiplier: float    # IPOPT's multiplier of the scaled row (minimisation form)
     marginal: float
     marginal_unit: str
+    #: the mill a power, filling or speed limit belongs to (a circuit); the unit of a setting
+    mill: str | None = None
+    unit_name: str | None = None
 
     def as_dict(self) -> dict:
         return {k: (float(v) if isinstance(v, (np.floating, float)) else v)
@@ -65,6 +68,18 @@ class OptimisationResult:
     accepted_by: str = ""
     #: the blend bounds in force {component: (lo, hi)}, mass fractions (lo == hi: fixed)
     blend_bounds: dict = field(default_factory=dict)
+    #: every mill's speed at the optimum (fraction of critical), the primary mill first
+    mill_speeds: dict = field(default_factory=dict)
+    #: a circuit's unit settings at the optimum {name: {unit, kind, parameter, value, ...}}
+    settings: dict = field(default_factory=dict)
+
+    @property
+    def bottleneck(self) -> dict | None:
+        """The mill whose active limit is worth most per 1 % of the limit, or None
+        (:func:`ocp.marginal_values.bottleneck`)."""
+        from .marginal_values import bottleneck
+
+        return bottleneck(self.constraints)
 
     @property
     def active(self) -> list:
@@ -90,6 +105,9 @@ class OptimisationResult:
             "blend_bounds_in_force": {c: list(v) for c, v in self.blend_bounds.items()},
             "active_constraints": [c.name for c in self.active],
             "constraints": [c.as_dict() for c in self.constraints],
+            "mills": self._mills_report(),
+            "settings": {k: dict(v) for k, v in self.settings.items()},
+            "bottleneck": self.bottleneck,
             "spec": _spec_dict(self.spec),
             "steady_state": self.steady_state.report(),
         }
@@ -111,6 +129,7 @@ class OptimisationResult:
                  "  product P80: " + ", ".join(
                      [f"{c} {ss.p80_mm(c):.3g} mm" for c in ss.components]
                      + [f"blend {ss.p80_mm():.3g} mm"]),
+                 *self._mill_lines(),
                  *self._circuit_lines(),
                  "  constraints (marginal value of the limit):"]
         for c in self.constraints:
@@ -121,6 +140,46 @@ class OptimisationResult:
                          f"{c.unit:<10s} {value}")
         return "\n".join(lines)
 
+
+    def _mills_report(self) -> dict:
+        """Each mill at the optimum: speed, power and filling with their limits."""
+        from .marginal_values import mill_figures
+
+        powers, fillings = mill_figures(self.steady_state)
+        limits = {(c.kind, c.mill): c for c in self.constraints if c.mill}
+        out = {}
+        for k, (name, speed) in enumerate(self.mill_speeds.items()):
+            power, filling = limits.get(("power", name)), limits.get(("filling", name))
+            out[name] = {"speed_fraction": speed, "power_kW": powers[k],
+                         "power_limit_kW": power.limit if power else None,
+                         "filling": fillings[k],
+                         "filling_limit": filling.limit if filling else None}
+        return out
+
+    def _mill_lines(self) -> list[str]:
+        """A circuit with several mills: each mill's figures, the bottleneck, the settings."""
+        if len(self.mill_speeds) < 2:
+            return []
+        lines = ["  mills:"]
+        for name, r in self._mills_report().items():
+            fill = (f"filling {r['filling']:.3f} of {r['filling_limit']:.3g}"
+                    if r["filling_limit"] is not None
+                    else f"filling {r['filling']:.3f} (its ball filling)")
+            lines.append(f"    {name:<12s} speed {100 * r['speed_fraction']:.1f} % of critical, "
+                         f"{r['power_kW']:.0f} of {r['power_limit_kW']:.0f} kW, {fill}")
+        for name, v in self.settings.items():
+            lines.append(f"  setting: {name} = {v['value']:.4g} {v['unit_of_value']}")
+        b = self.bottleneck
+        if b is None:
+            binding = ", ".join(c.name for c in self.active if "fixed" not in c.name)
+            lines.append("  bottleneck: no mill limit binds (the optimum is set by "
+                         f"{binding or 'the fixed decisions'})")
+        else:
+            lines.append(f"  bottleneck: {b['mill']} ({b['limit']} at its limit "
+                         f"{b['limit_value']:.4g}: {b['marginal']:+.4g} {b['marginal_unit']}, "
+                         f"{b['per_percent_of_limit']:.3g} {self.objective_unit} per 1 % of "
+                         f"the limit)")
+        return lines
 
     def _blend_bounds_lines(self) -> list[str]:
         """The blend bounds the optimum was found within: fixed, or each share's range."""

@@ -83,6 +83,21 @@ class OptimisationSpec:
         named range over (0, 1).
     feed_bounds_tph: (lo, hi) fresh feed; None = (10 % of the configured rate, unbounded).
     speed_bounds: (lo, hi) fraction of critical; None = fixed at the configured speed.
+
+    A circuit with several mills, crushers, screens, sumps (docs/optimise.md, "A whole
+    circuit"); each mapping is keyed by the unit's name in ``[flowsheet.units]`` (None: the
+    circuit's only unit of that kind), and a unit not named keeps its configured value:
+
+    mill_speed_bounds: {mill: (lo, hi)} speed of the other mills, fraction of critical (the
+        input ``unit_speed``); the primary mill's name stands for ``speed_bounds``.
+    mill_power_max_kw: {mill: kW} net power limit of a mill; default its installed power.
+    mill_filling_max: {mill: J} charge filling limit of a GTMMS mill; default ``filling_max``.
+    crusher_setting_bounds: {crusher: (lo, hi)} mm: Whiten's K1 of a ``crusher_whiten`` unit
+        (about its closed-side setting), K2 moved with it (K2 / K1 kept as configured).
+    screen_cut_bounds: {screen: (lo, hi)} mm: the corrected cut size d50c of a
+        ``screen_whiten`` unit (the aperture's effective cut).
+    water_bounds: {sump or mixer: (lo, hi)} t/h: the water added at a sump or mixer (the
+        cyclone feed water of a ball-mill sump).
     """
 
     objective: str = "throughput"
@@ -92,6 +107,12 @@ class OptimisationSpec:
     blend_bounds: dict = field(default_factory=dict)
     feed_bounds_tph: tuple[float, float] | None = None
     speed_bounds: tuple[float, float] | None = None
+    mill_speed_bounds: dict = field(default_factory=dict)
+    mill_power_max_kw: dict = field(default_factory=dict)
+    mill_filling_max: dict = field(default_factory=dict)
+    crusher_setting_bounds: dict = field(default_factory=dict)
+    screen_cut_bounds: dict = field(default_factory=dict)
+    water_bounds: dict = field(default_factory=dict)
 
     def __post_init__(self):
         if isinstance(self.product, ProductTarget):
@@ -127,6 +148,35 @@ class OptimisationSpec:
                 raise InputError(f"speed bounds (fraction of critical): need 0 < lo <= hi < 1, "
                                  f"got {lo:g}:{hi:g}")
             object.__setattr__(self, "speed_bounds", (lo, hi))
+        self._check_unit_settings()
+
+    def _check_unit_settings(self):
+        """The circuit's unit settings: pairs lo <= hi in their physical range, limits > 0
+        (the names and the ranges of the model are checked by the optimiser)."""
+        checks = {"mill_speed_bounds": ("mill speed bounds (fraction of critical)", 0.0, 1.0),
+                  "crusher_setting_bounds": ("crusher setting bounds (mm)", 0.0, math.inf),
+                  "screen_cut_bounds": ("screen cut bounds (mm)", 0.0, math.inf),
+                  "water_bounds": ("water addition bounds (t/h)", -1e-300, math.inf)}
+        for name, (what, low, high) in checks.items():
+            out = {}
+            for unit, pair in dict(getattr(self, name)).items():
+                lo, hi = _pair(pair, f"{what} of {unit or 'the unit'}")
+                if not (low < lo <= hi < high):
+                    bound = "0 <= lo" if low < 0 else "0 < lo"
+                    raise InputError(f"{what} of {unit or 'the unit'}: need {bound} <= hi"
+                                     + (f" < {high:g}" if math.isfinite(high) else "")
+                                     + f", got {lo:g}:{hi:g}")
+                out[unit] = (lo, hi)
+            object.__setattr__(self, name, out)
+        for unit, v in dict(self.mill_power_max_kw).items():
+            _check_positive(v, f"power limit (kW) of mill {unit}")
+        for unit, v in dict(self.mill_filling_max).items():
+            if not (isinstance(v, (int, float)) and math.isfinite(v)
+                    and 0.0 < v <= MAX_FILLING):
+                raise InputError(f"filling limit of mill {unit} must be in (0, {MAX_FILLING}] "
+                                 f"(the model's domain), got {v!r}")
+        object.__setattr__(self, "mill_power_max_kw", dict(self.mill_power_max_kw))
+        object.__setattr__(self, "mill_filling_max", dict(self.mill_filling_max))
 
     def with_(self, **changes) -> "OptimisationSpec":
         """A copy with fields replaced (validated again)."""
@@ -161,4 +211,10 @@ def _spec_dict(spec: OptimisationSpec) -> dict:
         "blend_bounds": {k: list(v) for k, v in spec.blend_bounds.items()},
         "feed_bounds_tph": list(spec.feed_bounds_tph) if spec.feed_bounds_tph else None,
         "speed_bounds": list(spec.speed_bounds) if spec.speed_bounds else None,
+        "mill_speed_bounds": {k: list(v) for k, v in spec.mill_speed_bounds.items()},
+        "mill_power_max_kW": dict(spec.mill_power_max_kw),
+        "mill_filling_max": dict(spec.mill_filling_max),
+        "crusher_setting_bounds_mm": {k: list(v) for k, v in spec.crusher_setting_bounds.items()},
+        "screen_cut_bounds_mm": {k: list(v) for k, v in spec.screen_cut_bounds.items()},
+        "water_bounds_tph": {k: list(v) for k, v in spec.water_bounds.items()},
     }

@@ -70,22 +70,52 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from gtmms_casadi.acceptance import (ACCEPTABLE, SUCCEEDED, accept, constraint_violation,
-                                     is_accepted)
+from gtmms_casadi.acceptance import (
+    ACCEPTABLE,
+    SUCCEEDED,
+    accept,
+    constraint_violation,
+    is_accepted,
+)
 from gtmms_casadi.config import check_speed_fraction
 from gtmms_casadi.errors import InputError, SolverError
 from gtmms_casadi.mill import MillModel
 from gtmms_casadi.quiet import IpoptProgress, progress_line, quiet_casadi
-from gtmms_casadi.steady_state import (DEFAULT_IPOPT_OPTIONS, MAX_FILLING, SteadyState,
-                                       SteadyStateSolver)
+from gtmms_casadi.steady_state import (
+    DEFAULT_IPOPT_OPTIONS,
+    MAX_FILLING,
+    SteadyState,
+    SteadyStateSolver,
+)
 
-from .optimisation_result import (ConstraintReport, OptimisationResult,  # noqa: F401
-                                  TradeOff, TradeOffPoint)
-from .optimisation_spec import (DEFAULT_FILLING_MAX, OBJECTIVES, PRODUCT_ROWS,  # noqa: F401
-                                InfeasibleSpec, OptimisationSpec, ProductTarget)
+from .circuit_decisions import (
+    DECISION_OPTIONS,
+    check_cut_range,
+    decided_parameters,
+    free_variables,
+    mill_power_and_filling,
+    mill_rows,
+    named_unit,
+    parameter_decisions,
+    unit_filling_cap,
+    with_decisions,
+)
+from .marginal_values import ACTIVE_TOL, constraint_reports, mill_figures  # noqa: F401
+from .optimisation_result import (  # noqa: F401
+    ConstraintReport,
+    OptimisationResult,
+    TradeOff,
+    TradeOffPoint,
+)
+from .optimisation_spec import (  # noqa: F401
+    DEFAULT_FILLING_MAX,
+    OBJECTIVES,
+    PRODUCT_ROWS,
+    InfeasibleSpec,
+    OptimisationSpec,
+    ProductTarget,
+)
 
-#: Relative distance to a limit under which a constraint counts as active.
-ACTIVE_TOL = 1e-5
 #: Slack (scaled units) above which the relaxed problem shows a specification unmet.
 SLACK_TOL = 1e-5
 #: Energy scale of the specific-energy objective (kWh/t).
@@ -113,14 +143,22 @@ class _Resolved:
     sense: float                 # -1 maximise, +1 minimise
     product_weights: np.ndarray  # (PRODUCT_ROWS, C+1, n)
     product_levels: np.ndarray   # (PRODUCT_ROWS,) fraction, -inf for unused rows
-    power_max_kw: float
-    filling_max: float
+    power_max_kw: float          # the primary mill's
+    filling_max: float           # the primary mill's
     blend_lo: np.ndarray
     blend_hi: np.ndarray
     feed_lo: float
     feed_hi: float
     speed_lo: float
     speed_hi: float
+    #: a circuit's other mills' speeds, its unit settings (decision units), every mill's
+    #: power limit (kW) and every GTMMS mill's filling limit (the primary first)
+    unit_speed_lo: np.ndarray = None
+    unit_speed_hi: np.ndarray = None
+    theta_lo: np.ndarray = None
+    theta_hi: np.ndarray = None
+    mill_power_max: np.ndarray = None
+    mill_filling_max: np.ndarray = None
 
 
 class ThroughputOptimiser:
@@ -128,12 +166,15 @@ class ThroughputOptimiser:
 
     Parameters
     ----------
-    model: the :class:`~gtmms_casadi.mill.MillModel`.
+    model: the :class:`~gtmms_casadi.mill.MillModel` (a mill, or a whole circuit).
     p: model parameter values (default: the configuration's).
     ipopt_options: overrides of :data:`OPTIMISER_IPOPT_OPTIONS`.
+    spec: a specification to check against the model before the NLP is built (a bad
+        option fails in seconds, not after the build: the CLI passes its own).
     """
 
-    def __init__(self, model: MillModel, p=None, ipopt_options: dict | None = None):
+    def __init__(self, model: MillModel, p=None, ipopt_options: dict | None = None,
+                 spec: OptimisationSpec | None = None):
         self.model = model
         cfg = model.config
         if not cfg.feed["rate_tph"] > 0:
@@ -145,7 +186,13 @@ class ThroughputOptimiser:
         self.power_ref = float(cfg.mill.installed_power_kw)
         L = model.layout
         self.nx, self.nz, self.C, self.n = L.state.size, L.lifted.size, L.C, L.n
+        #: the mills (primary first) and the unit settings that can be decided (a circuit)
+        self.mills = mill_rows(model)
+        self.U = len(model.mill_units)
+        self.decisions = parameter_decisions(model, self.p)
         self.steady = SteadyStateSolver(model)
+        if spec is not None:
+            self._resolve(spec)
         self._options = dict(OPTIMISER_IPOPT_OPTIONS)
         self._options.update(ipopt_options or {})
         self._options["expand"] = True
@@ -154,49 +201,66 @@ class ThroughputOptimiser:
         self.build_s = time.perf_counter() - t0
 
     # ------------------------------------------------------------------ NLP
-    def _build(self):
+    def _symbols(self):
+        """The NLP's decision and parameter symbols, and the model inputs / parameters."""
         m, L = self.model, self.model.layout
-        nx, nz, C, n = self.nx, self.nz, self.C, self.n
-        nw = nx + nz
-        w_hat = ca.SX.sym("w", nw)
-        feed_hat = ca.SX.sym("feed_hat")
-        blend = ca.SX.sym("blend", C)
-        speed = ca.SX.sym("speed")
-        scale = ca.SX.sym("scale", nw)
-        p = ca.SX.sym("p", len(m.parameters))
-        obj_w = ca.SX.sym("objective_weights", 2 + C)
-        prod_w = ca.SX.sym("product_weights", PRODUCT_ROWS * (C + 1) * n)
-        ratio = ca.SX.sym("water_ratio")
-
-        w = scale * w_hat
-        x, z = w[:nx], w[nx:]
-        feed = self.feed_ref * feed_hat
+        C, n = self.C, self.n
+        s = {"w_hat": ca.SX.sym("w", self.nx + self.nz), "feed_hat": ca.SX.sym("feed_hat"),
+             "blend": ca.SX.sym("blend", C), "speed": ca.SX.sym("speed"),
+             "unit_speed": ca.SX.sym("unit_speed", self.U),
+             "theta": ca.SX.sym("theta", len(self.decisions)),
+             "scale": ca.SX.sym("scale", self.nx + self.nz),
+             "p": ca.SX.sym("p", len(m.parameters)),
+             "obj_w": ca.SX.sym("objective_weights", 2 + C),
+             "prod_w": ca.SX.sym("product_weights", PRODUCT_ROWS * (C + 1) * n),
+             "ratio": ca.SX.sym("water_ratio")}
+        feed = self.feed_ref * s["feed_hat"]
         u = ca.SX.zeros(L.inputs.size)
         u[L.inputs.slice("feed_rate")] = feed
-        u[L.inputs.slice("blend")] = blend
-        u[L.inputs.slice("water")] = ratio * feed
-        u[L.inputs.slice("speed")] = speed
-        xdot, alg = m.dae(x, z, u, p)
-        out = m.outputs(x=x, u=u, p=p)
-        power, filling = self._power_and_filling(z)
+        u[L.inputs.slice("blend")] = s["blend"]
+        u[L.inputs.slice("water")] = s["ratio"] * feed
+        u[L.inputs.slice("speed")] = s["speed"]
+        if self.U:
+            u[L.inputs.slice("unit_speed")] = s["unit_speed"]
+        s["feed"], s["u"] = feed, u
+        # the unit settings decided replace their model parameters (circuit_decisions.py)
+        s["p_model"] = (decided_parameters(m, s["p"], s["theta"], self.decisions)
+                        if self.decisions else s["p"])
+        return s
+
+    def _build(self):
+        m = self.model
+        nx, C, n = self.nx, self.C, self.n
+        s = self._symbols()
+        w = s["scale"] * s["w_hat"]
+        x, z, u, p_model, feed, blend = w[:nx], w[nx:], s["u"], s["p_model"], s["feed"], s["blend"]
+        xdot, alg = m.dae(x, z, u, p_model)
+        out = m.outputs(x=x, u=u, p=p_model)
+        powers, fillings = mill_power_and_filling(m, z, out)
         passing = out["passing"]                       # (C+1, n): components, then blend
         product_rows = []
         for r in range(PRODUCT_ROWS):
-            block = prod_w[r * (C + 1) * n:(r + 1) * (C + 1) * n]
+            block = s["prod_w"][r * (C + 1) * n:(r + 1) * (C + 1) * n]
             weights = ca.reshape(block, n, C + 1).T    # (C+1, n), row-major as packed
             product_rows.append(ca.sum1(ca.sum2(weights * passing)))
-        g_balance = ca.vertcat(xdot / scale[:nx], alg / scale[nx:])
-        # the model's domain cap (steady_state.py): filling <= MAX_FILLING
-        g_fixed = ca.vertcat(ca.sum1(blend), filling / MAX_FILLING)
-        g_spec = ca.vertcat(*product_rows, power / self.power_ref, filling)
-        specific_energy = power / (feed + 1e-9)
+        g_balance = ca.vertcat(xdot / s["scale"][:nx], alg / s["scale"][nx:])
+        # the model's domain cap (steady_state.py): the primary mill's filling <= MAX_FILLING
+        g_fixed = ca.vertcat(ca.sum1(blend), fillings[0] / MAX_FILLING)
+        # every mill's power (scaled by its installed power), every GTMMS mill's filling
+        g_spec = ca.vertcat(*product_rows,
+                            *[pw / row.installed_kw for pw, row in zip(powers, self.mills)],
+                            *fillings)
+        # specific energy of the whole circuit: every mill's net power over the fresh feed
+        specific_energy = sum(powers[1:], powers[0]) / (feed + 1e-9)
         objective_value = ca.vertcat(feed, feed * blend, specific_energy)
-        f = ca.dot(obj_w, ca.vertcat(feed / self.feed_ref, feed * blend / self.feed_ref,
-                                     specific_energy / ENERGY_REF_KWH_T))
-        decisions = ca.vertcat(w_hat, feed_hat, blend, speed)
-        params = ca.vertcat(p, scale, obj_w, prod_w, ratio)
-        self._n_balance = nw
-        self._n_spec = PRODUCT_ROWS + 2
+        f = ca.dot(s["obj_w"], ca.vertcat(feed / self.feed_ref, feed * blend / self.feed_ref,
+                                          specific_energy / ENERGY_REF_KWH_T))
+        decisions = ca.vertcat(s["w_hat"], s["feed_hat"], blend, s["speed"], s["unit_speed"],
+                               s["theta"])
+        params = ca.vertcat(s["p"], s["scale"], s["obj_w"], s["prod_w"], s["ratio"])
+        self._n_balance = nx + self.nz
+        self._n_fillings = len(fillings)
+        self._n_spec = PRODUCT_ROWS + len(powers) + len(fillings)
         g_all = ca.vertcat(g_balance, g_fixed, g_spec)
         nlp = {"x": decisions, "p": params, "f": f, "g": g_all}
         self._progress = IpoptProgress("throughput_progress", decisions.numel(), g_all.numel(),
@@ -204,7 +268,7 @@ class ThroughputOptimiser:
         self.solver = ca.nlpsol("throughput", "ipopt", nlp,
                                 {**self._options, "iteration_callback": self._progress})
         self._values = ca.Function("values", [decisions, params],
-                                   [g_spec, objective_value, u, x, z, out["p80_mm"]])
+                                   [g_spec, objective_value, u, x, z, out["p80_mm"], p_model])
 
         # relaxed problem (built on first need): slacks on the specification rows
         self._relaxed_parts = (decisions, params, g_balance, g_fixed, g_spec)
@@ -216,7 +280,8 @@ class ThroughputOptimiser:
         if self._relaxed_solver is None:
             decisions, params, g_balance, g_fixed, g_spec = self._relaxed_parts
             s = ca.SX.sym("slack", self._n_spec)
-            sign = ca.DM([1.0] * PRODUCT_ROWS + [-1.0, -1.0])   # product rows are ">=" rows
+            # product rows are ">=" rows, the mills' power and filling rows "<="
+            sign = ca.DM([1.0] * PRODUCT_ROWS + [-1.0] * (self._n_spec - PRODUCT_ROWS))
             g_relaxed = ca.vertcat(g_balance, g_fixed, g_spec + sign * s)
             nlp = {"x": ca.vertcat(decisions, s), "p": params, "f": ca.sum1(s), "g": g_relaxed}
             self._relaxed_progress = IpoptProgress(
@@ -228,9 +293,10 @@ class ThroughputOptimiser:
         return self._relaxed_solver
 
     def _power_and_filling(self, z):
-        """Net power (kW) and filling in the lifted aggregates z (the model's own closed form:
-        in x the power is a nonlinear function of sums over every hold-up, with a dense
-        Hessian; building the LKAB NLP took 21 s that way instead of ~1 s)."""
+        """The primary mill's net power (kW) and filling in the lifted aggregates z (the
+        model's own closed form: in x the power is a nonlinear function of sums over every
+        hold-up, with a dense Hessian; building the LKAB NLP took 21 s that way instead of
+        ~1 s)."""
         return self.model.lifted_power_and_filling(z)
 
     # ------------------------------------------------------------------ spec -> numbers
@@ -252,10 +318,32 @@ class ThroughputOptimiser:
             # passing_at of the identity: the interpolation weights of the passing values
             prod_w[r, row] = m.passing_at(np.eye(n), t.size_mm)
             levels[r] = t.percent / 100.0
+        lo, hi = self._blend_bounds(spec)
+        F0 = self.feed_ref
+        f_lo, f_hi = spec.feed_bounds_tph or (0.1 * F0, np.inf)
+        speed_bounds = spec.speed_bounds
+        named = named_unit(spec.mill_speed_bounds, [r.name for r in self.mills], "mill",
+                           "--speed-bounds")
+        if self.mills[0].name in named:       # the primary mill by its unit name
+            speed_bounds = named.pop(self.mills[0].name)
+        sp = m.config.mill.speed_fraction
+        s_lo, s_hi = speed_bounds or (sp, sp)
+        if speed_bounds is not None:
+            for v in (s_lo, s_hi):
+                check_speed_fraction(v, m.config.power.model,
+                                     key="speed_bounds (--speed-bounds)")
+        power_max = m.config.mill.installed_power_kw if spec.power_max_kw is None \
+            else spec.power_max_kw
+        r = _Resolved(weights, unit, ref, sense, prod_w, levels, power_max,
+                      spec.filling_max, lo, hi, f_lo, f_hi, s_lo, s_hi)
+        self._resolve_circuit(spec, r, named)
+        return r
 
-        # no bounds given: the optimum for the ore the mill gets, the config's blend fixed
-        # (a planner frees a share by giving its availability; unnamed shares are then free)
-        lo = np.zeros(C) if spec.blend_bounds else m._nominal_blend().astype(float)
+    def _blend_bounds(self, spec):
+        """No bounds given: the optimum for the ore the mill gets, the config's blend fixed
+        (a planner frees a share by giving its availability; unnamed shares are then free)."""
+        C = self.C
+        lo = np.zeros(C) if spec.blend_bounds else self.model._nominal_blend().astype(float)
         hi = np.ones(C) if spec.blend_bounds else lo.copy()
         for name, (a, b) in spec.blend_bounds.items():
             c = self._component(name, "blend bounds")
@@ -263,18 +351,63 @@ class ThroughputOptimiser:
         if lo.sum() > 1.0 + 1e-12 or hi.sum() < 1.0 - 1e-12:
             raise InputError(f"blend bounds: no blend sums to 1 within them (lower bounds sum "
                              f"to {lo.sum():.4g}, upper bounds to {hi.sum():.4g})")
-        F0 = self.feed_ref
-        f_lo, f_hi = spec.feed_bounds_tph or (0.1 * F0, np.inf)
-        sp = m.config.mill.speed_fraction
-        s_lo, s_hi = spec.speed_bounds or (sp, sp)
-        if spec.speed_bounds is not None:
-            for v in (s_lo, s_hi):
-                check_speed_fraction(v, m.config.power.model,
-                                     key="speed_bounds (--speed-bounds)")
-        power_max = m.config.mill.installed_power_kw if spec.power_max_kw is None \
-            else spec.power_max_kw
-        return _Resolved(weights, unit, ref, sense, prod_w, levels, power_max,
-                         spec.filling_max, lo, hi, f_lo, f_hi, s_lo, s_hi)
+        return lo, hi
+
+    def _resolve_circuit(self, spec, r: _Resolved, unit_speeds: dict) -> None:
+        """The circuit's part of the numbers: other mills' speeds, unit settings, each mill's
+        power and filling limits (names and ranges checked against the model: exit 2)."""
+        m = self.model
+        sp = np.array([u.speed_fraction for u in m.mill_units], dtype=float)
+        r.unit_speed_lo, r.unit_speed_hi = sp.copy(), sp.copy()
+        for j, unit in enumerate(m.mill_units):
+            if unit.name in unit_speeds:
+                lo, hi = unit_speeds[unit.name]
+                model_kind = unit.model.config.power.model if unit.kind == "gtmms_mill" \
+                    else "morrell"
+                for v in (lo, hi):
+                    check_speed_fraction(v, model_kind,
+                                         key=f"speed bounds of mill {unit.name} (--speed-bounds)")
+                r.unit_speed_lo[j], r.unit_speed_hi[j] = lo, hi
+        self._resolve_settings(spec, r)
+        mills = [row.name for row in self.mills]
+        power = named_unit(spec.mill_power_max_kw, mills, "mill", "--power-max")
+        filling = named_unit(spec.mill_filling_max, mills, "mill", "--filling-max")
+        r.power_max_kw = power.pop(mills[0], r.power_max_kw)
+        r.filling_max = filling.pop(mills[0], r.filling_max)
+        r.mill_power_max = np.array([r.power_max_kw] + [power.get(row.name, row.installed_kw)
+                                                         for row in self.mills[1:]])
+        caps = [r.filling_max]
+        for row in self.mills[1:]:
+            if not row.has_filling:
+                if row.name in filling:
+                    raise InputError(f"--filling-max {row.name}: the filling of the "
+                                     f"{row.kind} mill {row.name!r} is its ball filling, a "
+                                     f"constant of the unit, not a limit to set")
+                continue
+            unit = m.mill_units[row.unit_index]
+            cap = unit_filling_cap(unit, r.unit_speed_lo[row.unit_index],
+                                   r.unit_speed_hi[row.unit_index])
+            caps.append(min(filling.get(row.name, spec.filling_max), cap))
+        r.mill_filling_max = np.array(caps)
+
+    def _resolve_settings(self, spec, r: _Resolved) -> None:
+        """Bounds of the unit settings (decision units): configured value unless freed."""
+        values = [float(self.p[self.model.parameters.names.index(d.key)])
+                  for d in self.decisions]
+        r.theta_lo, r.theta_hi = np.array(values), np.array(values)
+        for kind, field_name, what in (("crusher", "crusher_setting_bounds", "crusher"),
+                                       ("screen", "screen_cut_bounds", "screen"),
+                                       ("water", "water_bounds", "sump or mixer")):
+            of_kind = [d for d in self.decisions if d.kind == kind]
+            option = DECISION_OPTIONS[kind]
+            given = named_unit(getattr(spec, field_name), [d.unit for d in of_kind], what,
+                               option)
+            for d in of_kind:
+                if d.unit in given:
+                    lo, hi = given[d.unit]
+                    check_cut_range(self.model, d, lo, hi, self.p)
+                    j = self.decisions.index(d)
+                    r.theta_lo[j], r.theta_hi[j] = lo, hi
 
     def _component(self, name: str, where: str) -> int:
         try:
@@ -296,20 +429,36 @@ class ThroughputOptimiser:
                                    spec_r.blend_hi)
             speed = float(np.clip(L.inputs.get(start.u, "speed"), spec_r.speed_lo,
                                   spec_r.speed_hi))
-            u = self._inputs(F, blend, speed)
-            if np.allclose(u, start.u, rtol=1e-12, atol=1e-12):
+            units = (np.clip(L.inputs.get(start.u, "unit_speed"), spec_r.unit_speed_lo,
+                             spec_r.unit_speed_hi) if self.U else ())
+            theta = np.clip(self._settings_of(start.p), spec_r.theta_lo, spec_r.theta_hi)
+            u = self._inputs(F, blend, speed, units)
+            p = self._parameters(theta)
+            if np.allclose(u, start.u, rtol=1e-12, atol=1e-12) and \
+                    np.allclose(p, start.p, rtol=1e-12, atol=1e-12):
                 return start
             try:
-                return self.steady.solve(u, self.p, guess=start, diagnose=False)
+                return self.steady.solve(u, p, guess=start, diagnose=False)
             except SolverError:
                 pass   # fall back to a cold start below
+        return self._cold_start(spec_r)
+
+    def _cold_start(self, spec_r: _Resolved) -> SteadyState:
+        """From the configured operating point projected into the bounds, backing off the feed
+        when the mill overloads there."""
+        m = self.model
         blend = _project_blend(m._nominal_blend(), spec_r.blend_lo, spec_r.blend_hi)
         speed = float(np.clip(m.config.mill.speed_fraction, spec_r.speed_lo, spec_r.speed_hi))
+        units = np.clip([u.speed_fraction for u in m.mill_units], spec_r.unit_speed_lo,
+                        spec_r.unit_speed_hi)
+        p = self._parameters(np.clip(self._settings_of(self.p), spec_r.theta_lo,
+                                     spec_r.theta_hi))
         F = float(np.clip(self.feed_ref, spec_r.feed_lo, spec_r.feed_hi))
         last = None
         for attempt in range(8):
             try:
-                return self.steady.solve(self._inputs(F, blend, speed), self.p, diagnose=False)
+                return self.steady.solve(self._inputs(F, blend, speed, units), p,
+                                         diagnose=False)
             except SolverError as exc:   # e.g. overloaded at the configured feed: back off
                 last = exc
                 if F <= spec_r.feed_lo:
@@ -322,15 +471,26 @@ class ThroughputOptimiser:
                 f"<= {MAX_FILLING}) at that feed (the mill overloads)", last.status,
                 [f"feed rate >= {spec_r.feed_lo:g} t/h"])
         try:   # the last attempt again, its failure explained in the mill's terms
-            return self.steady.solve(self._inputs(F, blend, speed), self.p)
+            return self.steady.solve(self._inputs(F, blend, speed, units), p)
         except SolverError as exc:
             last = exc
         raise SolverError(f"no steady state to start the optimisation from: {last.message}",
                           getattr(last, "status", ""))
 
-    def _inputs(self, feed, blend, speed) -> np.ndarray:
+    def _inputs(self, feed, blend, speed, unit_speeds=()) -> np.ndarray:
+        extra = {"unit_speed": np.asarray(unit_speeds, dtype=float)} if self.U else {}
         return self.model.layout.inputs.pack(feed_rate=feed, blend=blend,
-                                             water=self.water_ratio * feed, speed=speed)
+                                             water=self.water_ratio * feed, speed=speed,
+                                             **extra)
+
+    def _settings_of(self, p) -> np.ndarray:
+        """The unit settings decided (decision units) in a numeric parameter vector."""
+        names = self.model.parameters.names
+        return np.array([float(p[names.index(d.key)]) for d in self.decisions])
+
+    def _parameters(self, theta) -> np.ndarray:
+        """The model parameters with the unit settings at ``theta`` (decision units)."""
+        return with_decisions(self.model, self.p, self.decisions, theta)
 
     # ------------------------------------------------------------------ solve
     def solve(self, spec: OptimisationSpec | None = None,
@@ -352,8 +512,11 @@ class ThroughputOptimiser:
         w0 = np.concatenate([ss0.x, ss0.z])
         scale = np.maximum(np.abs(w0), 1e-6 * max(ss0.feed_rate_tph, 1.0))
         L = self.model.layout
+        refs = np.array([d.ref for d in self.decisions])
         x0 = np.concatenate([w0 / scale, [ss0.feed_rate_tph / self.feed_ref],
-                             L.inputs.get(ss0.u, "blend"), [L.inputs.get(ss0.u, "speed")]])
+                             L.inputs.get(ss0.u, "blend"), [L.inputs.get(ss0.u, "speed")],
+                             L.inputs.get(ss0.u, "unit_speed") if self.U else [],
+                             self._settings_of(ss0.p) / refs if self.decisions else []])
         params = np.concatenate([self.p, scale, r.objective_weights, r.product_weights.ravel(),
                                  [self.water_ratio]])
         lbx, ubx = self._variable_bounds(r)
@@ -388,18 +551,31 @@ class ThroughputOptimiser:
         return res
 
     def _variable_bounds(self, r: _Resolved):
+        """Bounds of the decisions.  x, z >= 0 except where the model needs no bound: the
+        streams into the units with a hold-up and the contents of the linear units (sumps,
+        perfect-mixing mills), linear in non-negative quantities.  Their near-empty classes
+        (1e-12 t/h of 100 mm rock in a 12 mm screen's undersize, 1e-8 of their variable
+        scale) would sit at the barrier's scale against a bound they never reach, and IPOPT
+        stalled there at a residual of 1.4e-8 (examples/sabc_circuit.toml)."""
         nw = self._n_balance
-        lbx = np.concatenate([np.zeros(nw), [r.feed_lo / self.feed_ref], r.blend_lo, [r.speed_lo]])
+        refs = np.array([d.ref for d in self.decisions])
+        lo_w = np.zeros(nw)
+        lo_w[free_variables(self.model)] = -np.inf
+        lbx = np.concatenate([lo_w, [r.feed_lo / self.feed_ref], r.blend_lo, [r.speed_lo],
+                              r.unit_speed_lo, r.theta_lo / refs if self.decisions else []])
         ubx = np.concatenate([np.full(nw, np.inf), [r.feed_hi / self.feed_ref], r.blend_hi,
-                              [r.speed_hi]])
+                              [r.speed_hi], r.unit_speed_hi,
+                              r.theta_hi / refs if self.decisions else []])
         return lbx, ubx
 
     def _row_bounds(self, r: _Resolved):
-        nw = self._n_balance
-        lbg = np.concatenate([np.zeros(nw), [1.0, 0.0], r.product_levels, [-np.inf, -np.inf]])
+        nw, M, G = self._n_balance, len(self.mills), self._n_fillings
+        lbg = np.concatenate([np.zeros(nw), [1.0, 0.0], r.product_levels,
+                              np.full(M + G, -np.inf)])
         ubg = np.concatenate([np.zeros(nw), [1.0, self._filling_cap(r) / MAX_FILLING],
                               np.full(PRODUCT_ROWS, np.inf),
-                              [r.power_max_kw / self.power_ref, r.filling_max]])
+                              r.mill_power_max / np.array([row.installed_kw for row in self.mills]),
+                              r.mill_filling_max])
         return lbg, ubg
 
     def _filling_cap(self, r: _Resolved) -> float:
@@ -452,6 +628,15 @@ class ThroughputOptimiser:
         values = self._values(dec, params)
         g_spec = np.array(values[0].full()).ravel()
         p80 = np.array(values[5].full()).ravel()
+        names, best = self._unmet(spec, r, slack, g_spec, p80)
+        F = dec[self._n_balance] * self.feed_ref
+        where = ", ".join(f"{k}: {v}" for k, v in best.items())
+        raise InfeasibleSpec(
+            f"infeasible specification: cannot meet {' and '.join(names)} within the bounds "
+            f"(least violation reached: {where}, at feed {F:.4g} t/h)", status, names, best)
+
+    def _unmet(self, spec, r, slack, g_spec, p80):
+        """The specifications whose slack stays positive, with the best value reached."""
         names, best = [], {}
         for i, t in enumerate(spec.product):
             if slack[i] > SLACK_TOL:
@@ -459,98 +644,40 @@ class ThroughputOptimiser:
                 row = self.C if t.component is None else self._component(t.component, "")
                 best[t.label] = (f"{100 * g_spec[i]:.3g} % passing {t.size_mm:g} mm, "
                                  f"P80 {p80[row]:.3g} mm")
-        if slack[PRODUCT_ROWS] > SLACK_TOL:
-            label = f"net power <= {r.power_max_kw:g} kW"
-            names.append(label)
-            best[label] = f"{g_spec[PRODUCT_ROWS] * self.power_ref:.4g} kW"
-        if slack[PRODUCT_ROWS + 1] > SLACK_TOL:
-            label = f"filling <= {r.filling_max:g}"
-            names.append(label)
-            best[label] = f"filling {g_spec[PRODUCT_ROWS + 1]:.4g}"
-        F = dec[self._n_balance] * self.feed_ref
-        where = ", ".join(f"{k}: {v}" for k, v in best.items())
-        raise InfeasibleSpec(
-            f"infeasible specification: cannot meet {' and '.join(names)} within the bounds "
-            f"(least violation reached: {where}, at feed {F:.4g} t/h)", status, names, best)
+        several = len(self.mills) > 1
+        for j, row in enumerate(self.mills):
+            i = PRODUCT_ROWS + j
+            if slack[i] > SLACK_TOL:
+                label = (f"net power of {row.name} " if several else "net power ") + \
+                    f"<= {r.mill_power_max[j]:g} kW"
+                names.append(label)
+                best[label] = f"{g_spec[i] * row.installed_kw:.4g} kW"
+        filled = [row for row in self.mills if row.has_filling]
+        for j, row in enumerate(filled):
+            i = PRODUCT_ROWS + len(self.mills) + j
+            if slack[i] > SLACK_TOL:
+                label = (f"filling of {row.name} " if several else "filling ") + \
+                    f"<= {r.mill_filling_max[j]:g}"
+                names.append(label)
+                best[label] = f"filling {g_spec[i]:.4g}"
+        return names, best
 
     # ------------------------------------------------------------------ result
     def _result(self, spec, r, xo, params, scale, lam_g, lam_x, status, iterations, t0):
-        m, L, nw, C = self.model, self.model.layout, self._n_balance, self.C
-        g_spec, obj_values, u, x, z, _ = (np.array(v.full()).ravel()
-                                          for v in self._values(xo, params))
+        m, L = self.model, self.model.layout
+        g_spec, obj_values, u, x, _z, _, p_opt = (np.array(v.full()).ravel()
+                                                 for v in self._values(xo, params))
         # the steady state at the optimum, re-solved directly (Newton-polished, full report)
-        ss = self.steady.solve(u, self.p, guess=np.asarray(x))
+        ss = self.steady.solve(u, p_opt, guess=np.asarray(x))
         if spec.objective == "throughput":
             J = obj_values[0]
         elif spec.objective == "specific_energy":
             J = obj_values[-1]
         else:
             J = obj_values[1 + self._component(spec.objective.split(":", 1)[1], "objective")]
-        to_objective = -r.sense * r.objective_ref   # d J* / d bound = to_objective * lam / g_ref
-        lam_spec = lam_g[nw + 2:]
-        rows = []
-        for i, t in enumerate(spec.product):
-            value = g_spec[i]
-            if t.kind == "p80":
-                p80 = ss.p80_mm(t.component)
-                # envelope theorem: the target moves the constraint function (not its bound)
-                dgdT = self._passing_slope(ss, t)
-                marginal = r.sense * r.objective_ref * lam_spec[i] * dgdT
-                rows.append(ConstraintReport(
-                    t.label, "product", "<=", p80, t.size_mm, "mm",
-                    _at(value, t.percent / 100.0), float(lam_spec[i]), float(marginal),
-                    f"{r.objective_unit} per mm of P80 target"))
-            else:
-                marginal = to_objective * lam_spec[i] / 100.0
-                rows.append(ConstraintReport(
-                    t.label, "product", ">=", 100 * value, t.percent, "%",
-                    _at(value, t.percent / 100.0), float(lam_spec[i]), float(marginal),
-                    f"{r.objective_unit} per % passing"))
-        i = PRODUCT_ROWS
-        rows.append(ConstraintReport(
-            "net power", "power", "<=", g_spec[i] * self.power_ref, r.power_max_kw, "kW",
-            _at(g_spec[i] * self.power_ref, r.power_max_kw), float(lam_spec[i]),
-            float(to_objective * lam_spec[i] / self.power_ref), f"{r.objective_unit} per kW"))
-        i += 1
-        rows.append(ConstraintReport(
-            "filling", "filling", "<=", g_spec[i], r.filling_max, "-",
-            _at(g_spec[i], r.filling_max), float(lam_spec[i]),
-            float(to_objective * lam_spec[i] / 100.0),
-            f"{r.objective_unit} per % filling"))
-        # variable bounds: IPOPT's lam_x (> 0 at an upper bound, < 0 at a lower one)
-        iF = nw
-        F = xo[iF] * self.feed_ref
-        lamF = lam_x[iF]
-        if np.isfinite(r.feed_hi) or r.feed_lo > 0:
-            hi_side = lamF > 0 or (np.isfinite(r.feed_hi) and _at(F, r.feed_hi))
-            rows.append(ConstraintReport(
-                "feed rate " + ("upper" if hi_side else "lower") + " bound", "feed",
-                "<=" if hi_side else ">=", F, r.feed_hi if hi_side else r.feed_lo, "t/h",
-                _at(F, r.feed_hi if hi_side else r.feed_lo), float(lamF),
-                float(to_objective * lamF / self.feed_ref), f"{r.objective_unit} per t/h"))
-        for c, name in enumerate(m.components):
-            b, lam = xo[iF + 1 + c], lam_x[iF + 1 + c]
-            if r.blend_lo[c] == r.blend_hi[c]:
-                kind_name, side, limit = f"{name} share fixed", "=", r.blend_lo[c]
-            elif lam > 0 or _at(b, r.blend_hi[c]):
-                kind_name, side, limit = f"{name} share upper bound", "<=", r.blend_hi[c]
-            else:
-                kind_name, side, limit = f"{name} share lower bound", ">=", r.blend_lo[c]
-            rows.append(ConstraintReport(
-                kind_name, "blend", side, 100 * b, 100 * limit, "%", _at(b, limit), float(lam),
-                float(to_objective * lam / 100.0), f"{r.objective_unit} per % of blend"))
-        s, lam = xo[iF + 1 + C], lam_x[iF + 1 + C]
-        if r.speed_lo == r.speed_hi:
-            nm, side, limit = "speed fixed", "=", r.speed_lo
-        elif lam > 0 or _at(s, r.speed_hi):
-            nm, side, limit = "speed upper bound", "<=", r.speed_hi
-        else:
-            nm, side, limit = "speed lower bound", ">=", r.speed_lo
-        rows.append(ConstraintReport(
-            nm, "speed", side, 100 * s, 100 * limit, "% critical", _at(s, limit), float(lam),
-            float(to_objective * lam / 100.0), f"{r.objective_unit} per % of critical speed"))
+        rows = constraint_reports(self, spec, r, xo, lam_g, lam_x, ss, g_spec)
         self._check_spec_met(spec, r, ss)
-        return OptimisationResult(
+        res = OptimisationResult(
             spec=spec, status=status, iterations=iterations,
             wall_s=time.perf_counter() - t0, objective=spec.objective,
             objective_value=float(J), objective_unit=r.objective_unit,
@@ -561,6 +688,14 @@ class ThroughputOptimiser:
             _w=xo, _scale=scale,
             blend_bounds={c: (float(a), float(b))
                           for c, a, b in zip(m.components, r.blend_lo, r.blend_hi)})
+        res.mill_speeds = {row.name: float(L.inputs.get(u, "unit_speed")[row.unit_index]
+                                           if row.unit_index is not None
+                                           else L.inputs.get(u, "speed"))
+                           for row in self.mills}
+        res.settings = {d.name: {"unit": d.unit, "kind": d.kind, "parameter": d.key,
+                                 "value": float(v), "unit_of_value": d.unit_label}
+                        for d, v in zip(self.decisions, self._settings_of(p_opt))}
+        return res
 
     def _passing_slope(self, ss: SteadyState, t: ProductTarget) -> float:
         """d(passing fraction at size)/d(size) (1/mm) of the product at the optimum."""
@@ -579,10 +714,15 @@ class ThroughputOptimiser:
             got = self.model.passing_at(ss.passing_percent(t.component) / 100.0, t.size_mm)
             if got < t.percent / 100.0 - tol:
                 bad.append(f"{t.label}: {100 * got:.4g} % passing")
-        if ss.power_kw > r.power_max_kw * (1 + tol):
-            bad.append(f"power {ss.power_kw:.5g} kW > {r.power_max_kw:g}")
-        if ss.filling > r.filling_max + tol:
-            bad.append(f"filling {ss.filling:.5g} > {r.filling_max:g}")
+        powers, fillings = mill_figures(ss)
+        for row, power, limit in zip(self.mills, powers, r.mill_power_max):
+            if power > limit * (1 + tol):
+                bad.append(f"power of {row.name} {power:.5g} kW > {limit:g}")
+        filled = [row for row in self.mills if row.has_filling]
+        for row, limit in zip(filled, r.mill_filling_max):
+            got = fillings[self.mills.index(row)]
+            if got > limit + tol:
+                bad.append(f"filling of {row.name} {got:.5g} > {limit:g}")
         if bad:
             raise SolverError("the optimiser's point does not meet the specification at the "
                               "re-solved steady state: " + "; ".join(bad), "spec_not_met")
@@ -666,10 +806,6 @@ class ThroughputOptimiser:
             return 0
         sorted_values = np.asarray(values)[order]
         return int(np.argmin(np.abs(sorted_values - ref)))
-
-
-def _at(value: float, limit: float) -> bool:
-    return bool(abs(value - limit) <= ACTIVE_TOL * max(1.0, abs(limit)))
 
 
 def _project_blend(b0, lo, hi) -> np.ndarray:
