@@ -68,7 +68,7 @@ from gtmms_casadi.steady_state import SteadyStateSolver  # noqa: E402
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "examples" / "lkab_ka2_circuit.toml"
 RESIDUAL_FLOOR = 1e-8
 Q_MIN, Q_MAX = -5.0, 0.0
-METHODS = ("direct", "SM", "Wegstein")
+METHODS = ("direct", "direct IPOPT", "SM", "Wegstein")
 
 
 class Case:
@@ -88,8 +88,11 @@ class Case:
         t3 = time.perf_counter()
         self.torn_solver = SteadyStateSolver(self.torn_model)
         t4 = time.perf_counter()
-        self.build = {"circuit model": t1 - t0, "circuit solver": t2 - t1,
-                      "torn model": t3 - t2, "torn solver": t4 - t3}
+        self.ipopt_solver = SteadyStateSolver(self.model, method="ipopt")
+        t5 = time.perf_counter()
+        self.build = {"circuit model": t1 - t0, "circuit solver (Newton)": t2 - t1,
+                      "torn model": t3 - t2, "torn solver": t4 - t3,
+                      "circuit solver (IPOPT)": t5 - t4}
         self.u = self.model.inputs()
         self.p = self.model.parameter_values()
         self.torn_slice = self.torn_model.layout.inputs.slice("torn")
@@ -109,22 +112,26 @@ class Case:
 
     def answer(self, x) -> dict:
         out = self.model.evaluate_outputs(x, self.u, self.p)
+        load = out["circulating_load"]
         return {"p80_mm": float(np.ravel(out["p80_mm"])[-1]),
-                "power_kw": float(np.ravel(out["power_kw"])[0]),
-                "circulating_load": float(np.ravel(out["circulating_load"])[0])}
+                # every mill's power where the circuit has several
+                "power_kw": float(np.sum(np.ravel(out.get("mill_power_kw", out["power_kw"])))),
+                "circulating_load": float(np.ravel(load)[0])}
 
     # ------------------------------------------------------------- the methods
-    def direct(self, target=None) -> dict:
-        t0 = time.perf_counter()
-        ss = self.solver.solve()
-        wall = time.perf_counter() - t0
-        return {"x": ss.x, "wall": wall, "solves": 1, "ipopt": ss.iterations,
-                "residual": self.circuit_residual(ss.x), "converged": True}
+    def direct(self, target=None, ipopt: bool = False) -> dict:
+        """One cold solve of the whole circuit: Newton (the default path) or IPOPT alone."""
+        t0, c0 = time.perf_counter(), time.process_time()
+        ss = (self.ipopt_solver if ipopt else self.solver).solve()
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        return {"x": ss.x, "wall": wall, "cpu": cpu, "solves": 1, "ipopt": ss.iterations,
+                "residual": self.circuit_residual(ss.x), "converged": True,
+                "method": ss.method}
 
     def sequential(self, target: float, max_iter: int, wegstein: str | None = None) -> dict:
         """Sequential substitution on the torn stream (Wegstein-accelerated if ``wegstein``
         is "element" or "stream"), until the circuit residual is <= target."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         u = self.u_torn.copy()
         torn = np.zeros(self.n_torn)
         guess, ipopt = None, 0
@@ -159,8 +166,9 @@ class Case:
                 new = g
             x_prev, g_prev = torn, g
             torn = np.maximum(new, 0.0)   # a stream's flows stay >= 0
-        wall = time.perf_counter() - t0
-        return {"x": ss.x, "wall": wall, "solves": k, "ipopt": ipopt, "residual": r,
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        return {"x": ss.x, "wall": wall, "cpu": cpu, "solves": k, "ipopt": ipopt,
+                "residual": r,
                 "converged": converged, "history": history, "torn_change": change}
 
 
@@ -175,22 +183,26 @@ def run_case(case: Case, repeats: int, max_iter: int, wegstein: str) -> dict:
     for _ in range(repeats):
         d = case.direct()
         runs["direct"].append(d)
+        runs["direct IPOPT"].append(case.direct(ipopt=True))
         target = max(d["residual"], RESIDUAL_FLOOR)
         runs["SM"].append(case.sequential(target, max_iter))
         runs["Wegstein"].append(case.sequential(target, max_iter, wegstein=wegstein))
     last = {m: runs[m][-1] for m in METHODS}
     answers = {m: case.answer(last[m]["x"]) for m in METHODS}
     med = {m: statistics.median(r["wall"] for r in runs[m]) for m in METHODS}
+    cpu = {m: statistics.median(r["cpu"] for r in runs[m]) for m in METHODS}
     cl = answers["direct"]["circulating_load"]
     print(f"target residual max(direct's, {RESIDUAL_FLOOR:g}) = {target:.1e}; circulating "
           f"load {100 * cl:.2f} % of the fresh feed; alternating x{repeats}")
-    print("| method | median wall (s) | all runs (s) | mill solves | IPOPT iterations | "
-          "circuit residual | converged | P80 (mm) | power (kW) | circulating load (%) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print(f"direct: {last['direct']['method']}")
+    print("| method | median wall (s) | median CPU (s) | all runs, wall (s) | mill solves | "
+          "iterations | circuit residual | converged | P80 (mm) | power (kW) | "
+          "circulating load (%) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for m in METHODS:
         r, a = last[m], answers[m]
         walls = " ".join(f"{x['wall']:.3f}" for x in runs[m])
-        print(f"| {m} | {med[m]:.3f} | {walls} | "
+        print(f"| {m} | {med[m]:.3f} | {cpu[m]:.3f} | {walls} | "
               f"{r['solves']} | {r['ipopt']} | {r['residual']:.1e} | "
               f"{'yes' if r['converged'] else 'NO'} | {a['p80_mm']:.5f} | {a['power_kw']:.2f} | "
               f"{100 * a['circulating_load']:.4f} |")
@@ -201,14 +213,17 @@ def run_case(case: Case, repeats: int, max_iter: int, wegstein: str) -> dict:
             print(f"  {m}: residual per iteration x{rate:.3f} on average "
                   f"({h[0][0]:.1e} -> {h[-1][0]:.1e}); last torn change "
                   f"{last[m]['torn_change']:.1e} t/h")
-    diffs = {m: rel_diff(answers[m], answers["direct"]) for m in ("SM", "Wegstein")}
+    others = ("direct IPOPT", "SM", "Wegstein")
+    diffs = {m: rel_diff(answers[m], answers["direct"]) for m in others}
     same = all(v <= 1e-6 for v in diffs.values())
-    print(f"same answer (P80, power, circulating load): largest relative difference to "
-          f"direct: SM {diffs['SM']:.1e}, Wegstein {diffs['Wegstein']:.1e}"
-          f" -> {'same' if same else 'NOT the same'} (bar 1e-6)")
-    print(f"RATIO SM / direct {med['SM'] / med['direct']:.1f}, Wegstein / direct "
-          f"{med['Wegstein'] / med['direct']:.1f}, SM / Wegstein "
-          f"{med['SM'] / med['Wegstein']:.2f}")
+    print("same answer (P80, power, circulating load): largest relative difference to "
+          "direct: " + ", ".join(f"{m} {diffs[m]:.1e}" for m in others)
+          + f" -> {'same' if same else 'NOT the same'} (bar 1e-6)")
+    for what, t in (("wall", med), ("CPU", cpu)):
+        print(f"RATIO ({what}) SM / direct {t['SM'] / t['direct']:.1f}, Wegstein / direct "
+              f"{t['Wegstein'] / t['direct']:.1f}, direct IPOPT / direct "
+              f"{t['direct IPOPT'] / t['direct']:.1f}, SM / Wegstein "
+              f"{t['SM'] / t['Wegstein']:.2f}")
     return {"d50c": case.d50c, "cl": cl, "med": med, "last": last, "diffs": diffs}
 
 

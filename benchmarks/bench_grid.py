@@ -2,6 +2,7 @@
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_grid.py [CONFIG] [--classes 12,24,48,96]
         [--rules pivot,sieve] [--segments 3,6,8]
+    OPENBLAS_NUM_THREADS=1 python benchmarks/bench_grid.py [CONFIG] --scaling 24,48,96 [--reps 5]
 
 For each breakage-matrix rule and each grid (the sieve ratio that gives the number of classes
 between the config's top and bottom sizes) it builds the model and the solver, solves the
@@ -10,6 +11,10 @@ the product % passing at 0.1, 0.3, 1, 3 and 10 mm of each component and the blen
 and hold-up; then the change between the two finest grids, against the issue's bar (1 %
 relative, or 0.5 points of % passing).  Last, the steady state at several segment counts (the
 mean residence time is set by the transport parameters, the count sets the axial mixing).
+
+``--scaling 24,48,96`` instead times the cold solve (guess included) at each class count,
+Newton (the default path) and IPOPT alone alternately, medians of wall and CPU time, and
+prints the exponent e of the least-squares fit cost ~ n^e (issue 24, item 4).
 """
 
 from __future__ import annotations
@@ -49,7 +54,20 @@ def with_grid(data: dict, classes: int | None = None, rule: str | None = None,
     return d
 
 
-def solve(data: dict, source: str) -> dict:
+def _cold_times(solver, reps: int) -> tuple[float, float]:
+    """Median wall and CPU (process) time (s) of a cold solve, guess included."""
+    wall, cpu = [], []
+    for _ in range(reps):
+        t0, c0 = time.perf_counter(), time.process_time()
+        solver.solve()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall)), float(np.median(cpu))
+
+
+def solve(data: dict, source: str, reps: int = 1, ipopt: bool = False) -> dict:
+    """Build, solve cold; with ``reps`` > 1 the cold solve's median times (Newton, the
+    default path; and IPOPT alone with ``ipopt``, the two alternating)."""
     t0 = time.perf_counter()
     model = MillModel(parse_config(data, source))
     t1 = time.perf_counter()
@@ -60,13 +78,52 @@ def solve(data: dict, source: str) -> dict:
     except SolverError as exc:
         return {"n": model.sizes.n, "failed": f"{exc.status}: {exc.message}"}
     t3 = time.perf_counter()
+    timing = {}
+    if reps > 1:
+        other = SteadyStateSolver(model, method="ipopt") if ipopt else None
+        runs = {"newton": [], "ipopt": []}
+        for _ in range(reps):
+            runs["newton"].append(_cold_times(solver, 1))
+            if other is not None:
+                runs["ipopt"].append(_cold_times(other, 1))
+        for name, rows in runs.items():
+            if rows:
+                timing[name] = (float(np.median([r[0] for r in rows])),
+                                float(np.median([r[1] for r in rows])))
     names = [*model.components, None]
     passing = np.array([[float(model.passing_at(ss.passing_percent(c), x)) for x in SIZES_MM]
                         for c in names])
     return {"n": model.sizes.n, "model_s": t1 - t0, "solver_s": t2 - t1, "solve_s": t3 - t2,
             "iterations": ss.iterations, "passing": passing, "power_kw": ss.power_kw,
             "holdup_t": ss.holdup_t(), "components": [*model.components, "blend"],
-            "p80": [ss.p80_mm(c) for c in names], "residual": ss.residual}
+            "p80": [ss.p80_mm(c) for c in names], "residual": ss.residual,
+            "method": ss.method, "timing": timing,
+            "jacobian": (solver.system.n, solver.system.nnz)}
+
+
+def print_scaling(rows: list[dict]) -> None:
+    """The cold solve's cost against the number of classes n: medians (wall and CPU) of
+    Newton and IPOPT, and the exponent of a least-squares fit cost ~ n^e (log-log)."""
+    ok = [r for r in rows if "failed" not in r and r.get("timing")]
+    if len(ok) < 2:
+        print("no scaling fit (fewer than two grids solved)")
+        return
+    print("\n| classes | Jacobian rows / non-zeros | Newton cold wall / CPU (s) | "
+          "IPOPT cold wall / CPU (s) | path |")
+    print("|---|---|---|---|---|")
+    for r in ok:
+        t = r["timing"]
+        ip = " / ".join(f"{v:.3f}" for v in t["ipopt"]) if "ipopt" in t else "-"
+        print(f"| {r['n']} | {r['jacobian'][0]} / {r['jacobian'][1]} | "
+              f"{t['newton'][0]:.3f} / {t['newton'][1]:.3f} | {ip} | {r['method']} |")
+    n = np.log([r["n"] for r in ok])
+    for name in ("newton", "ipopt"):
+        if not all(name in r["timing"] for r in ok):
+            continue
+        for k, what in ((0, "wall"), (1, "CPU")):
+            e = np.polyfit(n, np.log([r["timing"][name][k] for r in ok]), 1)[0]
+            print(f"EXPONENT {name} cold solve ~ n^{e:.2f} ({what} time, "
+                  f"{', '.join(str(r['n']) for r in ok)} classes)")
 
 
 def print_grid_table(rule: str, rows: list[dict]) -> None:
@@ -110,7 +167,19 @@ def main(argv=None) -> None:
     ap.add_argument("--classes", default="12,24,48,96")
     ap.add_argument("--rules", default="pivot,sieve")
     ap.add_argument("--segments", default="3,6,8")
+    ap.add_argument("--scaling", default="",
+                    help="only the cost of the cold solve at these class counts (e.g. "
+                         "24,48,96): Newton and IPOPT alternately, and the fitted exponent")
+    ap.add_argument("--reps", type=int, default=5, help="repetitions of each timed solve")
+    ap.add_argument("--no-ipopt", action="store_true", help="time Newton only (--scaling)")
     args = ap.parse_args(argv)
+    if args.scaling:
+        data = tomllib.loads(Path(args.config).read_text())
+        print(f"=== {args.config}: cold steady state (guess included) on refined grids, "
+              f"{args.reps} repetitions, medians")
+        print_scaling([solve(with_grid(data, int(n)), args.config, max(args.reps, 2),
+                             not args.no_ipopt) for n in args.scaling.split(",")])
+        return
     data = tomllib.loads(Path(args.config).read_text())
     classes = [int(v) for v in args.classes.split(",")]
     print(f"=== {args.config}: steady state on refined size grids (cold start each)")

@@ -23,6 +23,16 @@ residual of 2e-6 in the balances.  So the package applies one rule to the steady
    :class:`SolverError` with status ``beyond_mill_volume`` (a mill fed water but no solids
    once "converged" to 321,277 m3 of water in a 165 m3 mill, issue 25).
 
+The Newton path of the steady state (:mod:`gtmms_casadi.steady_newton`, the default of
+:meth:`~gtmms_casadi.steady_state.SteadyStateSolver.solve`) has no IPOPT status of its own:
+its point is accepted under rule 1 (status ``Solve_Succeeded``, ``accepted_by`` the same)
+only when its max scaled residual is at most ``steady_newton.NEWTON_TOL`` (1e-10, ten times
+tighter than IPOPT's ``constr_viol_tol``), its mass balance closes to
+:data:`ACCEPTABLE_MASS_BALANCE_TOL`, its filling is within the caps IPOPT's NLP imposes,
+and rule 4 and the model's domain hold; anything else hands the start to IPOPT, and the
+result's ``method`` ("newton from the cold start", "ipopt from the cold start (newton
+failed: ...)") and ``report()["solver"]["name"]`` say which path answered.
+
 The scaled residual is each constraint row in the units the NLP sees: a balance row divided
 by the scale of its own variable (a hold-up balance in t/h over the hold-up in t, so 1/h: the
 fraction of the hold-up per hour that does not balance), a lifted definition by its

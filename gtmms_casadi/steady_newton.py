@@ -26,6 +26,13 @@ in.  The natural order beats COLAMD's and the minimum-degree orderings at every 
 ``benchmarks/bench_grid.py``), and it costs no ordering step at all, so nothing is gained by
 reusing a symbolic analysis across iterations (SuperLU offers none to reuse).
 
+Jacobian reuse: a Jacobian costs about four residuals (24 classes: 1.6 ms against 0.45 ms;
+its z columns go through AD of the breakage matrices), so the factors of one are kept for the
+next step after a full step that cut the scaled residual norm to :data:`REUSE_RATIO` of itself
+or less (the chord method while it converges fast), and the Jacobian is evaluated afresh at
+the current iterate otherwise, or when a step taken with old factors finds no decrease.  On
+LKAB (24 classes) a cold solve takes 9 steps with 2 Jacobians instead of 4 with 4.
+
 Line search: backtracking (Armijo, sufficient decrease 1e-4) on the 2-norm of the scaled
 residual F_i / max(|w_i|, floor) (the row scaling of the IPOPT path: a hold-up balance per
 t of that hold-up, 1/h), the scale frozen at the current iterate; every trial point is

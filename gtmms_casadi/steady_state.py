@@ -1,15 +1,21 @@
-"""Steady state of the mill, solved directly with IPOPT (not by time stepping).
+"""Steady state of the mill, solved directly (not by time stepping): by Newton's method on
+the lifted system (:mod:`gtmms_casadi.steady_newton`, the default), IPOPT its fallback.
 
 The steady state is the square nonlinear system
 
     xdot(x, z, u, p) = 0,   z - aggregates(x, u, p) = 0,   x >= 0, z >= 0,
 
 in the state x (hold-ups, water) and the lifted aggregates z of the model's semi-explicit
-DAE, posed as a feasibility NLP with a zero objective and handed to IPOPT
-with CasADi's exact sparse Jacobian and Hessian.  The NLP is built once per model
-(:class:`SteadyStateSolver`) with the inputs u, the parameters p and the variable scaling as
-NLP parameters, so repeated solves (other feed rates, blends, calibration parameters) reuse
-the same solver.
+DAE, solved first by Newton's method with the exact sparse Jacobian, a sparse LU and a projected
+line search (:mod:`gtmms_casadi.steady_newton`; ``SteadyStateSolver(method="newton")``, the
+default).  If Newton gives up, or its point is not an answer (beyond the filling cap, outside
+the model's domain or the mill's volume, mass balance open), the same start goes to the
+IPOPT path, and the result's ``method`` says so ("ipopt from the cold start (newton failed:
+why)").  The IPOPT path (alone with ``method="ipopt"``, or when IPOPT options are given):
+a feasibility NLP with a zero objective, CasADi's exact sparse Jacobian; the NLP is built
+once per model, on first need, with the inputs u, the parameters p and the variable scaling
+as NLP parameters, so repeated solves (other feed rates, blends, calibration parameters)
+reuse the same solver.
 
 Cold start: a physically reasoned initial guess, without time stepping.  Every term of the
 balance is first order in the hold-up once the rates are known, and at fixed rates the
