@@ -286,7 +286,9 @@ def register(subparsers) -> None:
     add_output_arguments(f, "measured and fitted size distributions and residuals")
     f.add_argument("--write-config", metavar="FITTED.toml",
                    help="write the config with the fitted values and their provenance "
-                        "(comments kept; never one of the inputs)")
+                        "(comments kept; never one of the inputs); on a circuit each value "
+                        "goes to its own unit's table, a value of a mill defined in its own "
+                        "file into a new copy FITTED.<unit>.toml beside it")
     f.add_argument("--force", action="store_true",
                    help="write --write-config even when the fit is not trustworthy")
     f.add_argument("--hessian", choices=("auto", "exact", "quasi-newton"), default="auto",

@@ -53,7 +53,6 @@ from gtmms_casadi.errors import InputError
 from .network import BLEND, Measurement, Network, Node, Reconciler
 from .survey import SizeData, Survey
 
-
 #: Unit kinds that break particles (by size only the solids of each component and the water
 #: balance across them); the mills are known to the model by name (``MillModel.mill_names``).
 BREAKING_KINDS = ("gtmms_mill", "ball_mill_perfect_mixing", "crusher_whiten")
@@ -472,8 +471,9 @@ def register(subparsers) -> None:
         "Weighted least squares of the survey's flows, compositions and size distributions "
         "subject to the mass balances of the plant the config describes: the mill alone "
         "(feed -> mill -> product), or a circuit ([flowsheet]) with every unit a node "
-        "(screens, cyclones, sumps and mixers balance size class by size class; the mill and "
-        "a crusher break particles, so only solids by component and water balance there; "
+        "(screens, cyclones, sumps and mixers balance size class by size class; every mill "
+        "(gtmms_mill and ball_mill_perfect_mixing units) and a crusher break particles, so "
+        "only solids by component and water balance there; "
         "water added at a sump or mixer is unmeasured); in every stream the blend is the sum "
         "of its components size by size, every distribution 0..100 % and monotone. Solved by "
         "IPOPT; adjustments in sigmas, the global chi-square test and the measurement test "

@@ -8,7 +8,6 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from gtmms_casadi.config import load_config
@@ -33,7 +32,7 @@ def sabc():
 def test_sensitivities_name_each_mill_and_stream(sabc):
     """Every mill's figures by its unit name, each stream's P80 and solids; before, only the
     primary mill's (``power_kw.ball_mill``: unknown output)."""
-    model, _, ss = sabc
+    _, _, ss = sabc
     s = ss.sensitivities(outputs=MILL_OUTPUTS + ["rate_tph.underflow"], wrt=[RD])
     assert s.outputs == MILL_OUTPUTS + ["rate_tph.underflow"]
     report = ss.report()
