@@ -159,7 +159,7 @@ def _flows(ss, flows, sig: dict, sc: dict) -> dict:
     sigmas (``flow_fraction`` of the value) where there is noise."""
     model = ss.model
     if flows and not model.is_circuit:
-        raise InputError("flows: named streams need a circuit ([flowsheet])")
+        raise InputError("--flows: named streams need a circuit ([flowsheet])")
     names = model.flowsheet.stream_names if flows else []
     C = len(model.components)
     solids = np.atleast_2d(ss.outputs.get("stream_solids_tph", np.zeros((0, 0))))
@@ -167,7 +167,7 @@ def _flows(ss, flows, sig: dict, sc: dict) -> dict:
     sigmas = {}
     for name in flows:
         if name not in names:
-            raise InputError(f"flows: unknown stream {name!r}; the circuit's streams are {names}")
+            raise InputError(f"--flows: unknown stream {name!r}; the circuit's streams are {names}")
         k = names.index(name)
         for q, v in ((f"rate_tph.{name}", float(solids[k * C:(k + 1) * C].sum())),
                      (f"water_tph.{name}", float(water[k]))):
@@ -207,18 +207,9 @@ def _check_streams(model, streams, components=None) -> None:
             raise InputError(f"--components: unknown column {c!r}; allowed: {names}")
 
 
-def main(argv=None) -> int:
-    """``python -m estimation.synthesize CONFIG OUT.csv [--set NAME=VALUE ...] [--noise]``:
-    write a SYNTHETIC survey from the steady state of CONFIG (parameters overridden by
-    ``--set``)."""
+def _parser():
+    """The command line of :func:`main`."""
     import argparse
-    import datetime
-    import sys
-
-    from gtmms_casadi.config import load_config
-    from gtmms_casadi.errors import SolverError
-    from gtmms_casadi.mill import MillModel
-    from gtmms_casadi.steady_state import SteadyStateSolver
 
     ap = argparse.ArgumentParser(prog="python -m estimation.synthesize",
                                  description="write a SYNTHETIC survey from a model steady state")
@@ -247,7 +238,22 @@ def main(argv=None) -> int:
                     help="add Gaussian noise: 1 %% passing, 2 %% power, 5 %% hold-up, 0.01 "
                          "volumetric fraction, 3 %% of a measured flow")
     ap.add_argument("--seed", type=int, default=1)
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    """``python -m estimation.synthesize CONFIG OUT.csv [--set NAME=VALUE ...] [--noise]``:
+    write a SYNTHETIC survey from the steady state of CONFIG (parameters overridden by
+    ``--set``)."""
+    import datetime
+    import sys
+
+    from gtmms_casadi.config import load_config
+    from gtmms_casadi.errors import SolverError
+    from gtmms_casadi.mill import MillModel
+    from gtmms_casadi.steady_state import SteadyStateSolver
+
+    args = _parser().parse_args(argv)
     try:
         values = {}
         for item in args.set:
