@@ -260,7 +260,7 @@ def main(argv=None) -> None:
         except SolverError as exc:
             print(f"\n=== {label}: no steady state: {exc.status}: {exc}")
     print("\n=== iterations against the circulating load (medians)")
-    print("| d50c (mm) | circulating load (%) | direct: IPOPT it., s | SM: mill solves, s | "
+    print("| d50c (mm) | circulating load (%) | direct: iterations, s | SM: mill solves, s | "
           "Wegstein: mill solves, s | SM / direct | Wegstein / direct |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:

@@ -11,6 +11,9 @@ the same scenarios are run with the tasks restricted to one worker and on both, 
 reported.  Chunks and warm starts are the sweep's own (:mod:`gtmms_casadi.sweep.order`,
 :func:`gtmms_casadi.sweep.runner.run_chunk`).
 
+``--methods``: only the scenarios per second of one process with the steady state by Newton
+(the default) and by IPOPT alone (``method="ipopt"``), alternately, rows counted by status.
+
 Also measured: the per-scenario cost in-process (``run_chunk`` without Dask) and of a single
 warm-started steady-state solve (from the neighbour's solution, median), so the Dask
 overhead per scenario shows; and the scheduler's cost per task (no-op tasks).  The
@@ -104,6 +107,44 @@ def _in_process(ctx, tasks) -> tuple[float, float]:
     return per_scenario, statistics.median(warm) if warm else float("nan")
 
 
+def _methods_in_process(ctx, tasks, repeats: int) -> None:
+    """Scenarios per second of one process (one worker, no Dask) with the steady state by
+    Newton (the default path of SteadyStateSolver, what the sweep builds) and by IPOPT alone
+    (method="ipopt", the path before issue 24), alternately; the scenarios without a steady
+    state counted for each (the same rows, the same statuses)."""
+    from collections import Counter
+
+    from gtmms_casadi.steady_state import SteadyStateSolver
+    from gtmms_casadi.sweep.runner import _ENGINES, run_chunk
+
+    for ids, values, coords in tasks:      # every engine built before the clock starts
+        run_chunk(ctx, ids, values, coords)
+    solvers = {key: {"newton": e.solver, "ipopt": SteadyStateSolver(e.model, method="ipopt")}
+               for key, e in _ENGINES.items()}
+    n = sum(len(ids) for ids, _, _ in tasks)
+    walls, cpus, statuses, methods = {"newton": [], "ipopt": []}, {"newton": [], "ipopt": []}, \
+        {}, {}
+    for _ in range(repeats):
+        for name in ("newton", "ipopt"):
+            for key, e in _ENGINES.items():
+                e.solver = solvers[key][name]
+            t0, c0 = time.perf_counter(), time.process_time()
+            rows = [r for ids, values, coords in tasks for r in run_chunk(ctx, ids, values, coords)]
+            walls[name].append(time.perf_counter() - t0)
+            cpus[name].append(time.process_time() - c0)
+            statuses[name] = Counter(r["status"] for r in rows)
+    for key, e in _ENGINES.items():
+        e.solver = solvers[key]["newton"]
+    for name in ("newton", "ipopt"):
+        print(f"  in-process, steady state by {name}: {n / statistics.median(walls[name]):.2f} "
+              f"scenarios/s wall, {n / statistics.median(cpus[name]):.2f} per CPU s (runs: "
+              f"{', '.join(f'{w:.2f} s' for w in walls[name])}); rows by status: "
+              f"{dict(statuses[name])}")
+    print(f"RATIO scenarios/s per worker, newton / ipopt: wall "
+          f"{statistics.median(walls['ipopt']) / statistics.median(walls['newton']):.2f}x, CPU "
+          f"{statistics.median(cpus['ipopt']) / statistics.median(cpus['newton']):.2f}x")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default=str(ROOT / "examples" / "lkab_ka2.toml"))
@@ -114,6 +155,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="alternating 1- and 2-worker runs")
     ap.add_argument("--chunk", type=int, default=None,
                     help="scenarios per task (default: what gtmms sweep chooses for 2 workers)")
+    ap.add_argument("--methods", action="store_true",
+                    help="only the in-process comparison of the steady state by Newton (the "
+                         "default) and by IPOPT alone, alternately (no Dask)")
     args = ap.parse_args(argv)
 
     from distributed import Client, LocalCluster
@@ -135,6 +179,9 @@ def main(argv=None) -> int:
     n = len(sel)
     print(f"{spec.name}: {n} scenarios ({spec.job['kind']}), {len(tasks)} tasks of up to "
           f"{size}, {len(groups)} structural group(s), model {model.config.name}")
+    if args.methods:
+        _methods_in_process(ctx, tasks, args.repeats)
+        return 0
 
     cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                            dashboard_address=None, silence_logs=50, env=dict(WORKER_ENV))
