@@ -1,8 +1,10 @@
 """Dynamic simulation of the mill with CasADi's SUNDIALS integrators.
 
 The model's lifted semi-explicit DAE (``MillModel.dae``: alg = z - aggregates(x, u, p)) is
-integrated by IDAS (variable-order BDF, exact sparse Jacobian from CasADi, sparse LU) with
-piecewise-constant inputs.  Each stretch of constant inputs is integrated across all of its
+integrated by IDAS (variable-order BDF, sparse LU) with piecewise-constant inputs.  The
+iteration matrix's blocks are the model's structured Jacobian (``MillModel.dae_jacobian``,
+assembled from the rate terms, exact), not CasADi's automatic differentiation of the residual:
+equal to rounding, and built in ~1 s where AD took ~9 s on LKAB (benchmarks/bench_simulate.py).  Each stretch of constant inputs is integrated across all of its
 output times in one IDAS call (IDAS steps past the output times and interpolates), so IDAS is
 restarted only where an input changes.
 
@@ -327,6 +329,29 @@ def _symbolic_dae(model: MillModel, method: str) -> dict:
             "quad": quad}
 
 
+def _structured_jacobian(model: MillModel, dae: dict) -> ca.Function:
+    """IDAS's Jacobian function ``jacF`` of the normalised DAE of :func:`_symbolic_dae`:
+    (t, x, z, p = [u; p; dt], u) -> (d ode/dx, d alg/dx, d ode/dz, d alg/dz), with
+    ode = dt xdot, from the model's structured Jacobian (:attr:`MillModel.dae_jacobian`,
+    exact: the balance is linear in the hold-ups once z is known).
+
+    Handed to ``casadi.integrator`` through its function cache, so CasADi does not
+    differentiate the residual itself: that AD took ~9 s of the simulator's ~11 s build on
+    the 294-state LKAB model and ~13 s on the SABC circuit, this ~1 s (shared with the
+    steady state, which builds the same function).  Names, inputs and output order are
+    those of the ``jacF`` CasADi would build; the sparsity is the structured one's."""
+    L = model.layout
+    nu, npar = L.inputs.size, len(model.parameters)
+    par = dae["p"]
+    u, p, dt = par[:nu], par[nu:nu + npar], par[nu + npar]
+    xdot_x, xdot_z, alg_x, alg_z = model.dae_jacobian(dae["x"], dae["z"], u, p)
+    return ca.Function("jacF", [ca.SX.sym("t", 0, 1), dae["x"], dae["z"], par,
+                                ca.SX.sym("u", 0, 1)],
+                       [dt * xdot_x, alg_x, dt * xdot_z, alg_z],
+                       ["t", "x", "z", "p", "u"],
+                       ["jac_ode_x", "jac_alg_x", "jac_ode_z", "jac_alg_z"])
+
+
 class _Engine:
     """One SUNDIALS integrator plugin over the normalised interval [0, 1], for any grid.
 
@@ -434,6 +459,10 @@ class Simulator:
         #: in :attr:`SimulationResult.integrator`; times are those of the call (a step's
         #: from 0)
         self.fallbacks: list[dict] = []
+        #: IDAS's Jacobian: "structured" (:func:`_structured_jacobian`, the default) or
+        #: "casadi_ad" (CasADi differentiates the residual: options that change how CasADi
+        #: builds functions, e.g. ``common_options``); "casadi_ad" for CVODES
+        self.jacobian = "casadi_ad"
         #: SUNDIALS statistics of the last integrator call (steps, evaluations, wall times)
         self.last_stats: dict = {}
         #: the last integration (a stretch of :meth:`run`, or a :meth:`step`): t_start_h,
@@ -471,8 +500,13 @@ class Simulator:
         dae, functions = shared.get(method, (None, None)) if shareable else (None, None)
         if dae is None:
             dae = _symbolic_dae(self.model, method)
+        if functions is None and method == "idas" and shareable:
+            # options that change how CasADi builds functions get CasADi's own Jacobian
+            functions = {"jacF": _structured_jacobian(self.model, dae)}
+        if method == "idas":
+            self.jacobian = "structured" if shareable else "casadi_ad"
         eng = _Engine(method, dae, self._starts(method), self._user_options, functions)
-        if shareable and functions is None:
+        if shareable and method not in shared:
             shared[method] = (dae, eng.functions)
         if self.jit:
             libs = {}
