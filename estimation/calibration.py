@@ -509,9 +509,8 @@ class Calibration:
                 entries[i] = t_scale[j] * t_hat[j]
             p = ca.vertcat(*entries)
             xdot, alg = m.dae(w[:pt.nx], w[pt.nx:], u, p)
-            _, filling = m.lifted_power_and_filling(w[pt.nx:])
             gs.append(ca.vertcat(xdot / scale[:pt.nx], alg / scale[pt.nx:],
-                                 filling / MAX_FILLING))
+                                 *pt.fillings(w[pt.nx:])))
             y = pt.observables.function(w[:pt.nx], u, p)
             r = inv_sigma * (ca.mtimes(ca.DM(H), y) - y_meas)
             f = f + 0.5 * ca.sumsqr(r)
@@ -652,9 +651,9 @@ class Calibration:
             x0.append(b.w0 / b.scale)
             lbx.append(np.zeros(nb))
             ubx.append(np.full(nb, np.inf))
-            lbg.append(np.zeros(nb + 1))
-            ubg.append(np.concatenate([np.zeros(nb),
-                                       [b.parts.steady.filling_cap(b.u) / MAX_FILLING]]))
+            caps = b.parts.filling_caps(b.u)
+            lbg.append(np.zeros(nb + len(caps)))
+            ubg.append(np.concatenate([np.zeros(nb), np.asarray(caps) / MAX_FILLING]))
             pv.append(np.concatenate([b.u, b.p_start, b.scale, b.data.measured, inv_sigma]))
         lbg, ubg = np.concatenate(lbg), np.concatenate(ubg)
         label = self._label(blocks)
@@ -736,10 +735,16 @@ class Calibration:
         return step, predicted, float(r @ r)
 
     def _filling_limited(self, blocks) -> list[str]:
-        """The surveys whose steady state at the estimate sits on the filling limit (where
-        the fit's inequality is active and the reduced view of the certificate does not hold)."""
-        return [b.survey.name for b in blocks
-                if b.ss.filling >= (1.0 - 1e-6) * b.parts.steady.filling_cap(b.u)]
+        """The surveys whose steady state at the estimate holds a mill on its filling limit
+        (where the fit's inequality is active and the reduced view of the certificate does not
+        hold); on a circuit, any of its GTMMS mills, named."""
+        out = []
+        for b in blocks:
+            at = b.parts.mills_at_filling_limit(b.ss)
+            if at:
+                out.append(b.survey.name if at == [None] else
+                           f"{b.survey.name}: {', '.join(n or 'the primary mill' for n in at)}")
+        return out
 
     def _certify(self, blocks, theta, lo, hi, hessian, status, stats, progress=False):
         """The estimate, its optimality gap and the Gauss-Newton steps taken.
@@ -897,6 +902,42 @@ def _weights_per_survey(surveys, weights) -> list:
     return out
 
 
+# ----------------------------------------------------------------------------- filling caps
+
+def _capped_units(model) -> list:
+    """The circuit's other mills with a filling limit (the GTMMS mills; the steady state's
+    own rule, :class:`SteadyStateSolver`)."""
+    return [unit for unit in model.mill_units if hasattr(unit, "model")]
+
+
+def mill_fillings(model, z) -> list:
+    """The filling rows of the fit's NLP (each J over MAX_FILLING): the configuration's own
+    mill's and every capped mill unit's, as expressions of the lifted variables z (numbers
+    for a numeric z)."""
+    L = model.layout
+    rows = [model.lifted_power_and_filling(z)[1] / MAX_FILLING]
+    for unit in _capped_units(model):
+        block = z[L.lifted.slice(f"unit:{unit.name}")]
+        rows.append(unit.model.lifted_power_and_filling(block)[1] / MAX_FILLING)
+    return rows
+
+
+def filling_caps(steady: SteadyStateSolver, u) -> list[float]:
+    """The filling caps (J) at inputs u, in the order of :func:`mill_fillings`: the
+    steady-state solver's (the power models' domains at each mill's speed)."""
+    return [steady.filling_cap(u), *steady.unit_filling_caps(u)]
+
+
+def mills_at_filling_limit(steady: SteadyStateSolver, ss: SteadyState) -> list:
+    """The mills on their filling caps at ``ss``: None for the configuration's own mill, the
+    unit name of another."""
+    model = ss.model
+    fill = [ss.filling] + [MAX_FILLING * float(f) for f in mill_fillings(model, ss.z)[1:]]
+    names = [None] + [unit.name for unit in _capped_units(model)]
+    return [n for n, f, cap in zip(names, fill, filling_caps(steady, ss.u))
+            if f >= (1.0 - 1e-6) * cap]
+
+
 class _ModelParts:
     """What the fit needs of one model: its steady-state solver, observables and the DAE
     residual's Jacobians (for the implicit-function sensitivities)."""
@@ -913,6 +954,15 @@ class _ModelParts:
         xd, al = model.dae(w[:self.nx], w[self.nx:], u, p)
         res = ca.vertcat(xd, al)
         self.dF = ca.Function("dF", [w, u, p], [ca.jacobian(res, w), ca.jacobian(res, p)])
+
+    def fillings(self, z) -> list:
+        return mill_fillings(self.model, z)
+
+    def filling_caps(self, u) -> list[float]:
+        return filling_caps(self.steady, u)
+
+    def mills_at_filling_limit(self, ss: SteadyState) -> list:
+        return mills_at_filling_limit(self.steady, ss)
 
     def sensitivities(self, ss: SteadyState, index) -> np.ndarray:
         import scipy.sparse as sp

@@ -154,3 +154,31 @@ def test_survey_quantities_of_a_mill_are_checked_against_the_circuit(sabc_survey
                        "bad.csv")
     with pytest.raises(InputError, match=r"unknown component\(s\) or mill\(s\) \['rod_mill'\]"):
         bad.check_against(model)
+
+
+def test_the_fit_keeps_every_gtmms_mill_inside_its_filling_cap():
+    """The fit's NLP bounds the filling of each GTMMS mill of the circuit (the AG mill and
+    the pebble mill), as the steady state does; before, only the primary mill's."""
+    import casadi as ca
+
+    from estimation.calibration import (
+        filling_caps,
+        mill_fillings,
+        mills_at_filling_limit,
+    )
+
+    model = MillModel(load_config(AG_PEBBLE))
+    steady = SteadyStateSolver(model)
+    z = ca.SX.sym("z", model.layout.lifted.size)
+    assert len(mill_fillings(model, z)) == 2
+    u = model.inputs()
+    caps = filling_caps(steady, u)
+    assert len(caps) == 2 and all(0 < c <= 0.6 for c in caps)
+    ss = steady.solve(u)
+    assert mills_at_filling_limit(steady, ss) == []
+    mills = ss.report()["mills"]
+    assert 0.6 * float(mill_fillings(model, ss.z)[1]) == pytest.approx(
+        mills["pebble_mill"]["filling_fraction"], rel=1e-6)
+    low = [0.99 * mills["ag_mill"]["filling_fraction"], caps[1]]
+    steady.filling_cap = lambda u: low[0]          # a cap the AG mill now sits above
+    assert mills_at_filling_limit(steady, ss) == [None]
