@@ -70,7 +70,7 @@ from .controls import canonical_objective
 from estimation.outcome import StepOutcome
 
 from .scenario import CONTROLLERS, LKAB_LIMITS, SCENARIOS, Scenario, load_scenario  # noqa: F401  (re-exported)
-from estimation.inputs import hardness_parameter_index, with_hardness
+from estimation.inputs import HARDNESS_RANGE, hardness_parameter_index, with_hardness
 
 from .mpc import FeedRateMPC, coarse_config, model_inputs
 from .pi import PIController, fit_fopdt, simc_tuning
@@ -118,9 +118,13 @@ def controller_model_of(plant: MillModel, spec: str) -> MillModel:
 def _check_estimator_keys(sc: Scenario, estimator: str) -> None:
     """The hardness state and the covariance rule are the EKF's: refused with the MHE
     (before anything is built, naming the keys)."""
-    if estimator != "ekf" and (sc.ekf_hardness_noise > 0 or sc.backoff_rule == "covariance"):
-        raise InputError("scenario.ekf_hardness_noise / scenario.backoff_rule 'covariance': "
-                         "the hardness state and the covariance back-off need the EKF "
+    if estimator != "ekf" and (sc.ekf_hardness_noise > 0 or sc.backoff_rule == "covariance"
+                               or sc.ekf_p80_bias_noise > 0
+                               or sc.controller_calibration != "none"):
+        raise InputError("scenario.ekf_hardness_noise / scenario.ekf_p80_bias_noise / "
+                         "scenario.backoff_rule 'covariance' / scenario.controller_calibration:"
+                         " the hardness state, the P80 bias state, the covariance back-off "
+                         "and the calibrated controller model need the EKF "
                          f"(--estimator ekf), got estimator {estimator!r}")
 
 
@@ -312,15 +316,17 @@ class ClosedLoop:
             for key in ("robust_share_offsets", "robust_hardness_offsets"):
                 if getattr(sc, key):
                     raise InputError(f"scenario.{key} needs controller 'condensed'")
-            if sc.ekf_hardness_noise > 0 or sc.backoff_rule != "fixed":
-                raise InputError("scenario.ekf_hardness_noise / backoff_rule 'covariance' "
+            if (sc.ekf_hardness_noise > 0 or sc.backoff_rule != "fixed"
+                    or sc.controller_calibration != "none"):
+                raise InputError("scenario.ekf_hardness_noise / backoff_rule 'covariance' / "
+                                 "controller_calibration "
                                  "need controller 'condensed'")
             return FeedRateMPC(model, s, reference=ref)
         from .condensed import CondensedMPC
 
         opts = {"rti": kind == "condensed-rti", "blocking": sc.blocking, **options}
         tree = sc.robust_share_offsets or sc.robust_hardness_offsets
-        if tree or sc.ekf_hardness_noise > 0:
+        if tree or sc.ekf_hardness_noise > 0 or sc.controller_calibration != "none":
             from .multistage import MultiStageMPC
 
             if opts["rti"]:
@@ -466,6 +472,49 @@ class ClosedLoop:
                                   f"P80 {truth['p80_mm']:.3f} mm")
         return tr, log
 
+    def calibrated_hardness(self, cm: MillModel) -> float:
+        """The controller model calibrated to the plant's mill weight
+        (``controller_calibration = "weight"``): the factor h on E_top (kWh/t) of the
+        ``hardness_components`` at which the controller model's steady state at the study's
+        start (``feed0_tph``, ``share_start``) holds the plant's mill weight there (t; what a
+        survey of the plant at steady state gives, the load cells averaged).  The secant
+        method on h (on LKAB the weight rises with h: harder ore is ground more slowly), to
+        1e-5 of the weight; computed once per model (a SolverError if no factor in
+        :data:`HARDNESS_RANGE` gives the weight to 1e-3).  A coarser model grinds differently, and holds less of the
+        competent component at the same feed (docs/mpc.md, "Offset-free control with a
+        coarser controller model")."""
+        cache = self.__dict__.setdefault("_calibrated", {})
+        if id(cm) in cache:
+            return cache[id(cm)]
+        sc = self.sc
+        target = float(np.sum(self.plant.evaluate_outputs(
+            self.x0, self._u(self.feed0, sc.share_start), self.p)["holdup_t"]))
+        idx = hardness_parameter_index(cm, sc.hardness_components)
+        solver = SteadyStateSolver(cm)
+        u = self._u(self.feed0, sc.share_start, cm)
+        lo, hi = HARDNESS_RANGE
+
+        def excess(h):
+            with interruptible("the controller model's calibration"):
+                ss = solver.solve(u, with_hardness(mpc_p(cm), idx, h), diagnose=False)
+            return ss.holdup_t() - target
+
+        h_a, h_b = 1.0, 1.05
+        f_a, f_b = excess(h_a), excess(h_b)
+        for _ in range(20):
+            if abs(f_b) < 1e-5 * target or f_b == f_a:
+                break
+            h_a, f_a, h_b = h_b, f_b, float(np.clip(h_b - f_b * (h_b - h_a) / (f_b - f_a),
+                                                    lo, hi))
+            f_b = excess(h_b)
+        if not abs(f_b) <= 1e-3 * target:
+            raise SolverError(f"controller_calibration 'weight': no hardness factor in "
+                              f"[{lo:g}, {hi:g}] gives the controller model the plant's mill "
+                              f"weight {target:.1f} t at {self.feed0:.0f} t/h (last {h_b:.3f}: "
+                              f"{f_b:+.1f} t)")
+        cache[id(cm)] = h_b
+        return h_b
+
     def _estimator(self, cm: MillModel, kind: str, mhe_horizon: int, x, feed, planned):
         """The MPC's state estimator on its model ``cm``, started at the initial steady state
         (the plant's own state when the models are the same)."""
@@ -473,15 +522,24 @@ class ClosedLoop:
         from estimation.mhe import MovingHorizonEstimator
 
         sc = self.sc
+        h0 = self.calibrated_hardness(cm) if sc.controller_calibration == "weight" else 1.0
+        p0 = with_hardness(mpc_p(cm), hardness_parameter_index(cm, sc.hardness_components), h0)
         with interruptible("the estimator's initial steady state"):
-            x_hat0 = (x if cm is self.plant else
-                      SteadyStateSolver(cm).solve(self._u(feed, planned, cm)).x)
+            x_hat0 = (x if cm is self.plant and h0 == 1.0 else
+                      SteadyStateSolver(cm).solve(self._u(feed, planned, cm), p0).x)
         if kind == "ekf":
-            return ExtendedKalmanFilter(
+            extra = ({"p80_bias_noise": sc.ekf_p80_bias_noise}
+                     if sc.ekf_p80_bias_noise > 0 else {})
+            ekf = ExtendedKalmanFilter(
                 cm, x_hat0, 0.0, self.dt_h, component=self.component, sigmas=sc.sigmas,
                 disturbance_noise=sc.ekf_disturbance_noise,
                 state_noise_rel=sc.ekf_state_noise, hardness_noise=sc.ekf_hardness_noise,
-                hardness_index=hardness_parameter_index(cm, sc.hardness_components))
+                p0_h=sc.ekf_hardness_p0,
+                hardness_index=hardness_parameter_index(cm, sc.hardness_components),
+                # the plant's integrator when the filter's model is the plant's: one build
+                simulator=self.sim if cm is self.plant else None, **extra)
+            ekf.hardness = h0        # the calibrated model's (1: the config's)
+            return ekf
         _check_estimator_keys(sc, kind)
         # same interface; a failed window is flagged and logged, not used blindly
         return MovingHorizonEstimator(cm, x_hat0, 0.0, self.dt_h, component=self.component,
@@ -527,9 +585,11 @@ class ClosedLoop:
         xs = cm.sizes.sieves
         spec = sc.p80_max_mm
         shifted = float(np.clip(spec * p80_model / max(y_meas[2], 1e-9), xs[-1], xs[0]))
+        # with the EKF's P80 bias the passing is corrected by it (_mpc_move), not here
+        passing = (0.0 if getattr(est, "estimates_p80_bias", False) else
+                   cm.passing_at(product, shifted) - cm.passing_at(product, spec))
         raw = np.array([float(o["filling"]) * (y_meas[1] / max(w_model, 1e-9) - 1.0),
-                        y_meas[0] - float(o["power_kw"]),
-                        cm.passing_at(product, shifted) - cm.passing_at(product, spec)])
+                        y_meas[0] - float(o["power_kw"]), passing])
         a = self.dt_h / (self.dt_h + sc.bias_filter_min / 60.0)
         self._bias = raw if self._bias is None else self._bias + a * (raw - self._bias)
         return self._bias
@@ -553,33 +613,64 @@ class ClosedLoop:
         estimate).  The rule of a chance constraint P(y <= limit) >= Phi(z) under the
         linearised, Gaussian estimate (e.g. z = 2: 97.7 %); nothing in it is tuned per run.
         The tightening is recorded (``log.backoffs``)."""
-        fn = self._sigma_fn.get(id(mpc.model))
-        if fn is None:
-            fn = self._sigma_fn[id(mpc.model)] = self._output_gradients(mpc.model, est)
-        feed, planned, speed, water = applied
-        share = float(np.clip(planned + est.d, 0.0, 1.0))
-        G = np.array(fn(est.x, feed, share, speed, water, getattr(est, "hardness", 1.0))
-                     .full())
-        G = G[:, :est.P.shape[0]]
+        _, G = self._outputs_at_estimate(mpc, est, applied)
         sd = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", G, est.P, G), 0.0))
         z = self.sc.backoff_sigmas
         self._last_backoff = (float(z * sd[0]), float(z * sd[1]))
         return np.array([z * sd[0], 0.0, -z * sd[1]])
 
+    def _outputs_at_estimate(self, mpc, est, applied):
+        """(y, G) at the EKF's estimate: y = [filling, product passing at the P80 limit]
+        of the controller model (the passing with the product shifted in size by the EKF's
+        P80 bias b, if it has one: :meth:`_p80_bias_passing`), G = dy/d(the filter's
+        state: hold-ups, share[, hardness][, b]) (CasADi AD, one function per model)."""
+        fn = self._sigma_fn.get(id(mpc.model))
+        if fn is None:
+            fn = self._sigma_fn[id(mpc.model)] = self._output_gradients(mpc.model, est)
+        feed, planned, speed, water = applied
+        share = float(np.clip(planned + est.d, 0.0, 1.0))
+        y, G = (np.array(v.full()) for v in fn(est.x, feed, share, speed, water,
+                                                getattr(est, "hardness", 1.0),
+                                                getattr(est, "p80_bias", 0.0)))
+        nx = est.x.size
+        cols = list(range(nx + 1))            # the hold-ups and the share
+        if getattr(est, "estimates_hardness", False):
+            cols.append(nx + 1)
+        if getattr(est, "estimates_p80_bias", False):
+            cols.append(nx + 2)
+        return y.ravel(), G[:, cols]
+
     def _output_gradients(self, cm: MillModel, est):
-        """CasADi function (x, feed, share, speed, water, hardness) -> d[filling, passing at
-        the P80 limit]/d(x, share, hardness) on the controller model ``cm``."""
+        """CasADi function (x, feed, share, speed, water, hardness, P80 bias b mm) ->
+        ([filling, passing at the P80 limit], their Jacobian in (x, share, hardness, b)) on
+        the controller model ``cm``; the passing that of the model's product shifted in
+        size so that its P80 is P80 + b: passing at spec x P80 / (P80 + b)."""
         import casadi as ca
 
         x = ca.SX.sym("x", cm.layout.state.size)
-        F, sh, n, w, h = (ca.SX.sym(k) for k in ("F", "share", "speed", "water", "h"))
+        F, sh, n, w, h, b = (ca.SX.sym(k) for k in ("F", "share", "speed", "water", "h", "b"))
         u = model_inputs(cm, F, sh, self.component, water_ratio=w, speed=n)
         idx = getattr(est, "hardness_index", hardness_parameter_index(cm))
         out = cm.outputs(x=x, u=u, p=with_hardness(mpc_p(cm), idx, h))
-        product = out["passing"][len(cm.components), :].T
-        y = ca.vertcat(out["filling"], cm.passing_at(product, self.sc.p80_max_mm))
-        return ca.Function("backoff_gradients", [x, F, sh, n, w, h],
-                           [ca.jacobian(y, ca.vertcat(x, sh, h))])
+        C = len(cm.components)
+        product = out["passing"][C, :].T
+        p80 = out["p80_mm"][C]
+        y = ca.vertcat(out["filling"], _passing_near(cm.sizes, product, self.sc.p80_max_mm,
+                                                     p80 / (p80 + b)))
+        return ca.Function("backoff_gradients", [x, F, sh, n, w, h, b],
+                           [y, ca.jacobian(y, ca.vertcat(x, sh, h, b))])
+
+    def _p80_bias_passing(self, mpc, est, applied) -> float:
+        """The EKF's P80 bias b (mm) as a bias of the product passing at the P80 limit: the
+        passing of the model's product shifted in size to P80 + b, less its own (< 0 when
+        the plant's product is coarser than the model's: the limit is tightened)."""
+        y_b, _ = self._outputs_at_estimate(mpc, est, applied)
+        b, est.p80_bias = est.p80_bias, 0.0
+        try:
+            y_0, _ = self._outputs_at_estimate(mpc, est, applied)
+        finally:
+            est.p80_bias = b
+        return float(y_b[1] - y_0[1])
 
     def _mpc_move(self, mpc, est, t, applied, lower, log: "_RunLog", y_meas=None):
         """((feed, planned share, speed, water), soft violation, note) of the MPC's move for
@@ -604,11 +695,17 @@ class ClosedLoop:
                     (sc.output_bias == "auto" and mpc.model is not self.plant))
         bias = self._output_bias(mpc, est, applied, y_meas) if (
             use_bias and y_meas is not None) else None
+        if getattr(est, "estimates_p80_bias", False):
+            # the EKF's P80 output disturbance: the product passing the MPC predicts is
+            # corrected by it (offset-free in the measured P80)
+            pb = np.array([0.0, 0.0, self._p80_bias_passing(mpc, est, applied)])
+            bias = pb if bias is None else bias + pb
         if sc.backoff_rule == "covariance":
             tight = self._covariance_backoff(mpc, est, applied)
             bias = tight if bias is None else bias + tight
         extra = ({"hardness": est.hardness}
-                 if getattr(est, "estimates_hardness", False) else {})
+                 if getattr(est, "estimates_hardness", False)
+                 or sc.controller_calibration != "none" else {})
         try:
             r = mpc.step(est.x, d, u_prev, share_bounds=bounds, bias=bias,
                          raise_on_failure=False, **extra)
@@ -640,6 +737,22 @@ class ClosedLoop:
             raise SolverError(f"plant simulation ({name} run): {exc.message}",
                               exc.status, exc.stats) from exc
         return x
+
+
+def _passing_near(sizes, passing, size_mm: float, ratio):
+    """Cumulative passing at ``size_mm`` x ``ratio`` (a CasADi expression in the ratio):
+    linear in log size between the two sieves bracketing ``size_mm`` (as
+    :func:`gtmms_casadi.sizes.passing_at`, whose bracket is fixed by a numeric size), so
+    extrapolated along that segment when the shifted size leaves it; at ratio 1 exactly
+    ``passing_at(size_mm)``."""
+    import casadi as ca
+
+    xs = sizes.sieves
+    i = int(np.searchsorted(-xs, -size_mm, side="right")) - 1
+    i = min(max(i, 0), sizes.n - 2)
+    w = (np.log(size_mm) + ca.log(ratio) - np.log(xs[i + 1])) / (np.log(xs[i])
+                                                                 - np.log(xs[i + 1]))
+    return w * passing[i] + (1.0 - w) * passing[i + 1]
 
 
 @dataclass

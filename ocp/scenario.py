@@ -120,6 +120,12 @@ class Scenario:
                                           # (1/sqrt(h)); 0: the EKF does not estimate it
     ekf_state_noise: float = 0.05         # EKF process noise of each hold-up (fraction of its
                                           # scale per sqrt(h))
+    controller_calibration: str = "none"  # "weight": the controller model's hardness factor
+                                          # calibrated to the plant's mill weight at the start
+    ekf_hardness_p0: float = 0.03         # the EKF's initial standard deviation of the
+                                          # hardness factor
+    ekf_p80_bias_noise: float = 0.0       # EKF random-walk intensity of an output bias on the
+                                          # measured P80 (mm per sqrt(h)); 0: none
     # a circuit with several mills: the limits of its other mills, by name, e.g.
     # { ball_mill = { max_power_kw = 5000.0 } } (max_filling, fraction of the mill volume;
     # max_power_kw, kW, default the installed power); the configuration's own mill takes
@@ -330,6 +336,9 @@ SCHEMA = {
     "backoff_sigmas": _n("standard deviations", 0.0),
     "ekf_hardness_noise": _n("1/sqrt(h)", 0.0),
     "ekf_state_noise": _n("fraction of the hold-up per sqrt(h)", 0.0),
+    "controller_calibration": Key("string", choices=("none", "weight")),
+    "ekf_hardness_p0": _n("", 0.0, open_low=True),
+    "ekf_p80_bias_noise": _n("mm per sqrt(h)", 0.0),
     "mill_limits": Key("table"),
 }
 

@@ -195,7 +195,8 @@ def test_the_covariance_rule_tightens_by_z_standard_deviations(small):
     # sigma^2 = g P g^T: with P the identity it is |g|^2
     est.P = np.eye(est.P.shape[0])
     g = np.array(loop._sigma_fn[id(mpc.model)](est.x, 40.0, float(np.clip(0.15 + est.d, 0, 1)),
-                                                loop.speed, loop.water_ratio, 1.0).full())
+                                                loop.speed, loop.water_ratio, 1.0, 0.0)[1]
+                 .full())
     b = loop._covariance_backoff(mpc, est, applied)
     assert b[0] == pytest.approx(4.0 * np.linalg.norm(g[0, :est.P.shape[0]]))
 
