@@ -46,6 +46,14 @@ always (the residual contracting slower than :data:`NEWTON_REFRESH_RATIO`, a sho
 ``tol`` of the LU's point (max norm of the scaled unknowns) and the inputs that enter A
 unchanged to ``tol`` (relative).  The sensitivities then come from that LU, at most ``tol``
 plus a Newton correction from the solution (:attr:`NewtonStep.lu_distance` says how far).
+
+**Compiled residual** (``jit=True``).  The residual is evaluated ~115 times per MPC step on
+LKAB (the step's largest cost, ~40 %); compiled by gcc -O1 (:mod:`gtmms_casadi.jit`, cached
+on disk by the hash of its C source, so one compile per model and machine: 14-18 s and
+0.5 GB for its 1.7 MB of C on LKAB) it evaluates in 0.23 ms against 0.35-0.40 ms in
+CasADi's virtual machine, to the same bits (the same operations in the same order).  The
+Jacobian is not compiled: its 10.7 MB of C took gcc -O1 over 6 GB (4 min, 9 GB uncapped),
+and at -O0 (6.5 min, 5.3 GB) it ran 1.44 against 1.71 ms.
 """
 
 from __future__ import annotations
@@ -58,12 +66,19 @@ import scipy.sparse as sps
 import scipy.sparse.linalg as spla
 
 from gtmms_casadi.errors import SolverError
+from gtmms_casadi.jit import compiled_function
 from gtmms_casadi.mill import MillModel
 
 #: Refresh the Newton Jacobian when the residual contracts slower than this per iteration.
 NEWTON_REFRESH_RATIO = 0.2
 #: Halvings of Newton's step before its line search is declared failed.
 LINE_SEARCH_HALVINGS = 12
+
+
+def _maxabs(a: np.ndarray) -> float:
+    """max |a| (the ndarray method: numpy's module-level wrapper costs as much again on
+    these 326-vectors, evaluated ~10^4 times per closed loop)."""
+    return float(np.abs(a).max())
 
 
 class Evaluator:
@@ -120,12 +135,16 @@ class ImplicitEulerStep:
         (e.g. :func:`estimation.inputs.model_inputs` of feed, share, speed, water).
     x_scale, z_scale: scales of the states and the lifted aggregates (their units).
     who: how error messages name the caller ("condensed MPC", "MHE").
+    jit: evaluate the step's residual as C compiled by gcc (cached on disk,
+        :mod:`gtmms_casadi.jit`; a gcc failure is a GTMMSError naming the function), not by
+        CasADi's virtual machine (module docstring, "Compiled residual").
     The symbols (``w``, ``xp``, ``v``, ``X``, ``Z``, ``u``) are kept for callers that build
     outputs of the same step (measurements, predicted outputs).
     """
 
     def __init__(self, model: MillModel, p, inputs, nv: int, x_scale, z_scale, h: float, *,
-                 newton_tol: float, newton_max_iter: int, who: str, name: str = "ie"):
+                 newton_tol: float, newton_max_iter: int, who: str, name: str = "ie",
+                 jit: bool = False):
         L = model.layout
         self.nx, self.nz = nx, nz = L.state.size, L.lifted.size
         self.nw = nw = nx + nz
@@ -158,13 +177,26 @@ class ImplicitEulerStep:
         self._A = sps.csc_matrix((np.zeros(sp.nnz()), np.array(sp.row(), dtype=np.int32),
                                   np.array(sp.colind(), dtype=np.int32)), shape=sp.shape)
         self._G = np.zeros(nw)
+        #: jit=True: per compiled function its library path, gcc time (s), whether cached
+        self.jit_libraries: list[dict] = []
         self._jg = Evaluator(self.jacobian_function, [self._A.data, self._G])
-        self._g = Evaluator(self.residual_function)
+        # the residual compiled (jit), the Jacobian not: module docstring, "Compiled"
+        self._g = Evaluator(self._compiled(self.residual_function, jit))
         self._gv = Evaluator(ca.Function(f"{name}_step_dv", [w, xp, v],
                                          [ca.densify(ca.jacobian(G, v))]))
         self._z0 = Evaluator(ca.Function(f"{name}_z0", [xp, v],
                                          [model.aggregates(xp * xsc, u, p) / zsc]))
         self.stats = {"newton_iterations": 0, "jacobians": 0, "residuals": 0, "projections": 0}
+
+    def _compiled(self, fn: ca.Function, jit: bool) -> ca.Function:
+        """fn, or with ``jit`` its gcc-compiled library (:func:`gtmms_casadi.jit.
+        compiled_function`, cached on disk by the hash of its C source: the same
+        arithmetic, evaluated as C instead of by CasADi's virtual machine)."""
+        if not jit:
+            return fn
+        compiled, record = compiled_function(fn)
+        self.jit_libraries.append({"function": fn.name(), **record})
+        return compiled
 
     # ------------------------------------------------------------------ pieces
     def initial_w(self, xp, v) -> np.ndarray:
@@ -189,7 +221,7 @@ class ImplicitEulerStep:
     def _project(self, w) -> np.ndarray:
         """w projected onto w >= 0 (the module's rule), counted when it moves a component by
         more than newton_tol."""
-        if np.min(w) < -self.newton_tol:
+        if w.min() < -self.newton_tol:
             self.stats["projections"] += 1
         return np.maximum(w, 0.0)
 
@@ -205,7 +237,7 @@ class ImplicitEulerStep:
                 return False
         d = np.maximum(w0, 0.0)
         d -= step.w_lu
-        return float(np.max(np.abs(d, out=d))) <= tol
+        return float(np.abs(d, out=d).max()) <= tol
 
     def solve(self, w0, xp, v, lu0: NewtonStep | None = None) -> NewtonStep:
         """Newton on G(w; xp, v) = 0 from w0, iterates projected onto w >= 0; a SolverError
@@ -221,7 +253,7 @@ class ImplicitEulerStep:
         else:
             lu, G = self.jacobian(w, xp, v)
             at_w, w_lu, v_lu, jacs = True, w, v, 1
-        r = np.max(np.abs(G))
+        r = _maxabs(G)
         if not np.isfinite(r):
             raise SolverError(f"{self.who}: the mill model gives NaN/Inf at the first guess of "
                               "an implicit Euler step of the hold-ups", "newton_failed", {})
@@ -239,14 +271,14 @@ class ImplicitEulerStep:
                                       f"Euler step of the mill's hold-ups (|G| = {r:.3g})",
                                       "newton_failed", {})
                 lu, G = self.jacobian(w, xp, v)
-                r, at_w, w_lu, v_lu, jacs = np.max(np.abs(G)), True, w, v, jacs + 1
+                r, at_w, w_lu, v_lu, jacs = _maxabs(G), True, w, v, jacs + 1
                 continue
             wt, Gt, rt, a = step
             ratio = rt / r
             w, G, r, at_w = wt, Gt, rt, False
             if r > tol and (ratio > self.refresh_ratio or a < 1.0):
                 lu, G = self.jacobian(w, xp, v)
-                r, at_w, w_lu, v_lu, jacs = np.max(np.abs(G)), True, w, v, jacs + 1
+                r, at_w, w_lu, v_lu, jacs = _maxabs(G), True, w, v, jacs + 1
         self.stats["newton_iterations"] += iters
         return NewtonStep(w=w, lu=lu, w_lu=w_lu, at_solution=at_w, iterations=iters,
                           jacobians=jacs, residual=float(r),
@@ -260,7 +292,7 @@ class ImplicitEulerStep:
         for _ in range(LINE_SEARCH_HALVINGS):
             wt = self._project(w + a * dw)
             Gt = self.residual(wt, xp, v)
-            rt = np.max(np.abs(Gt))
+            rt = _maxabs(Gt)
             if np.isfinite(rt) and rt < r:
                 return wt, Gt, rt, a
             a *= 0.5

@@ -169,7 +169,10 @@ class CondensedOptions:
     rti: real-time iteration, one QP per sample.
     blocking: move blocking, the lengths (samples) of the blocks of constant moves, summing
         to the horizon; None = one move per sample.
-    newton_tol: max |G| of a converged implicit-Euler step (scaled residual); newton_max_iter.
+    newton_tol: max |G| of a converged implicit-Euler step (scaled residual: a relative
+        error of the hold-ups' balance over a step); 1e-8 (before issue 21's step-time work
+        1e-9: over the 72 steps of the LKAB loop the first moves agree to 6e-8 t/h, with
+        1000 of 8400 residual evaluations fewer); newton_max_iter.
     exact_sensitivities: re-evaluate the step Jacobian at the converged point for the
         sensitivities (otherwise the last Newton Jacobian, within a step of it).
     hessian: "gauss-newton" uses the objective's Hessian (exact, or Gauss-Newton for
@@ -219,7 +222,7 @@ class CondensedOptions:
     tol_decrease: float = 1e-4
     rti: bool = False
     blocking: list | None = None
-    newton_tol: float = 1e-9
+    newton_tol: float = 1e-8
     newton_max_iter: int = 40
     exact_sensitivities: bool = False
     hessian: str = "bfgs"
@@ -233,6 +236,7 @@ class CondensedOptions:
     carry_correction: bool = True
     newton_refresh_ratio: float = NEWTON_REFRESH_RATIO
     final_jacobian_tol: float | None = None
+    jit: bool = False
 
     def __post_init__(self):
         if self.qp_solver not in QP_SOLVER_OPTIONS:
@@ -259,9 +263,10 @@ class CondensedOptions:
                 check.positive(getattr(self, name), name)
         check.in_range(self.newton_refresh_ratio, "newton_refresh_ratio", 0.0, 1.0,
                        open_low=True, open_high=True)
-        if not isinstance(self.carry_correction, bool):
-            raise InputError(f"carry_correction must be true or false, got "
-                             f"{self.carry_correction!r}")
+        for name in ("carry_correction", "jit"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(f"{name} must be true or false, got "
+                                 f"{getattr(self, name)!r}")
 
 
 def _damped_bfgs(H, s, y):
@@ -369,7 +374,7 @@ class CondensedMPC(SQPProblem):
             product_component=s.product_component, mv_columns=[mv.column for mv in self.mvs],
             target_size_mm=s.setpoint if s.objective_kind == "p80" else None,
             newton_tol=o.newton_tol, newton_max_iter=o.newton_max_iter,
-            exact_sensitivities=o.exact_sensitivities)
+            exact_sensitivities=o.exact_sensitivities, jit=o.jit)
         pr.core.refresh_ratio = o.newton_refresh_ratio
         return pr
 

@@ -72,7 +72,9 @@ class HorizonPredictor:
     and optionally speed and water (default: ``speed``, ``water_ratio``).  ``mv_columns``:
     the plan columns (0 feed, 1 share, 2 speed, 3 water) to differentiate in; default the
     first ``nv`` (1: the feed only, 2: feed and share).  ``target_size_mm``: the size of the
-    "passing_target" output (a tracked P80; default the spec size).
+    "passing_target" output (a tracked P80; default the spec size).  ``jit``: the step's
+    residual and Jacobian compiled by gcc (:class:`~estimation.implicit_euler.
+    ImplicitEulerStep`).
     """
 
     def __init__(self, model: MillModel, p, x_scale, z_scale, *, sample_h: float,
@@ -80,7 +82,7 @@ class HorizonPredictor:
                  speed: float, product_size_mm, product_component=None, nv: int = 1,
                  mv_columns=None, target_size_mm=None,
                  newton_tol: float = 1e-9, newton_max_iter: int = 40,
-                 exact_sensitivities: bool = False):
+                 exact_sensitivities: bool = False, jit: bool = False):
         self.model = m = model
         L = m.layout
         self.nx, self.nz = nx, nz = L.state.size, L.lifted.size
@@ -102,7 +104,7 @@ class HorizonPredictor:
             m, self.p, lambda v: model_inputs(m, v[0], v[1], component, water_ratio=v[3],
                                               speed=v[2]),
             PLAN_COLUMNS, self.xsc, self.zsc, h, newton_tol=newton_tol,
-            newton_max_iter=newton_max_iter, who="condensed MPC", name="cmpc")
+            newton_max_iter=newton_max_iter, who="condensed MPC", name="cmpc", jit=jit)
         self.jac_sparsity = core.jac_sparsity
         self._jacobian_sx = core.jacobian_function
         w, v, X, Z, u = core.w, core.v, core.X, core.Z, core.u
