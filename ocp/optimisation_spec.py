@@ -153,10 +153,13 @@ class OptimisationSpec:
     def _check_unit_settings(self):
         """The circuit's unit settings: pairs lo <= hi in their physical range, limits > 0
         (the names and the ranges of the model are checked by the optimiser)."""
-        checks = {"mill_speed_bounds": ("mill speed bounds (fraction of critical)", 0.0, 1.0),
-                  "crusher_setting_bounds": ("crusher setting bounds (mm)", 0.0, math.inf),
-                  "screen_cut_bounds": ("screen cut bounds (mm)", 0.0, math.inf),
-                  "water_bounds": ("water addition bounds (t/h)", -1e-300, math.inf)}
+        checks = {"mill_speed_bounds": ("mill speed bounds (--speed-bounds, fraction of "
+                                        "critical)", 0.0, 1.0),
+                  "crusher_setting_bounds": ("crusher setting bounds (--crusher-setting, mm)",
+                                             0.0, math.inf),
+                  "screen_cut_bounds": ("screen cut bounds (--screen-cut, mm)", 0.0, math.inf),
+                  "water_bounds": ("water addition bounds (--water-bounds, t/h)", -1e-300,
+                                   math.inf)}
         for name, (what, low, high) in checks.items():
             out = {}
             for unit, pair in dict(getattr(self, name)).items():
@@ -169,11 +172,12 @@ class OptimisationSpec:
                 out[unit] = (lo, hi)
             object.__setattr__(self, name, out)
         for unit, v in dict(self.mill_power_max_kw).items():
-            _check_positive(v, f"power limit (kW) of mill {unit}")
+            _check_positive(v, f"power limit (--power-max, kW) of mill {unit}")
         for unit, v in dict(self.mill_filling_max).items():
             if not (isinstance(v, (int, float)) and math.isfinite(v)
                     and 0.0 < v <= MAX_FILLING):
-                raise InputError(f"filling limit of mill {unit} must be in (0, {MAX_FILLING}] "
+                raise InputError(f"filling limit (--filling-max) of mill {unit} must be in "
+                                 f"(0, {MAX_FILLING}] "
                                  f"(the model's domain), got {v!r}")
         object.__setattr__(self, "mill_power_max_kw", dict(self.mill_power_max_kw))
         object.__setattr__(self, "mill_filling_max", dict(self.mill_filling_max))

@@ -18,6 +18,12 @@ from CasADi:
     with u = (F, blend, water = r_w F, speed): the configured water-to-solids ratio r_w
     (``feed.water_tph / feed.rate_tph``) is kept, so the feed's % solids stays as configured.
 
+A circuit (:mod:`ocp.circuit_decisions`) adds the other mills' speeds, the crusher setting,
+the screen cut and the sump water as decisions, one power row per mill and one filling row
+per GTMMS mill (P_net,m <= P_max,m, J_m <= J_max,m), the product rows on the circuit product;
+the specific energy is the circuit's (sum of the mills' power over the fresh feed).  The
+report's marginal values per mill and the bottleneck: :mod:`ocp.marginal_values`.
+
 Product size.  "P80 <= T" is written as "passing at T >= 80 %": the model's P80 and its
 ``passing_at`` both interpolate the passing curve linearly in (log size, passing) between
 sieves, so the two statements are the same, but the passing form is a fixed linear

@@ -169,9 +169,9 @@ def test_bad_unit_settings_name_the_option(opt, kwargs, match):
 
 
 def test_bad_setting_pairs_in_the_spec():
-    with pytest.raises(InputError, match="water addition bounds"):
+    with pytest.raises(InputError, match=r"water addition bounds \(--water-bounds"):
         OptimisationSpec(water_bounds={"sump": (500.0, 100.0)})
-    with pytest.raises(InputError, match="filling limit of mill sag"):
+    with pytest.raises(InputError, match=r"filling limit \(--filling-max\) of mill sag"):
         OptimisationSpec(mill_filling_max={"sag": 0.9})
 
 
