@@ -2,6 +2,14 @@
 
 These run on numbers only; a CasADi symbol passes through unchecked (its value is not known
 when the graph is built).  No check ever clamps: a bad value is an error, never corrected.
+
+Where a number is checked: a configuration's numbers when it is read (:mod:`gtmms_casadi.
+config`, errors naming the key path), a number given later where it enters (an input
+override, a parameter value, a state).  The sub-model functions (discharge, transport,
+energy, power, appearance, units) check their arguments for a caller with numbers; the
+model's build calls them with ``checked=False`` (their values were checked when the
+configuration was read), so no check runs inside the symbolic build
+(tests/test_flowsheet_model.py).
 """
 
 from __future__ import annotations
