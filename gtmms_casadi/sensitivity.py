@@ -37,7 +37,10 @@ output of the model (``power_kw``, ``specific_energy_kwh_t``, ``filling``,
 (ore, t) and ``holdup_t.<component>``, ``water_t`` (water hold-up), ``p80_mm.<component>``
 and ``p80_mm.blend``, ``product_rate_tph.<component|blend>``,
 ``volumetric_fraction.<component>`` (the mill average of the report), and
-``passing_percent.<component|blend>@<size mm>`` (product % passing a size).  A few aliases
+``passing_percent.<component|blend>@<size mm>`` (product % passing a size); on a circuit
+each mill by its unit name (:data:`MILL_OUTPUTS`: ``power_kw.<mill>``, ``filling.<mill>``,
+``specific_energy_kwh_t.<mill>``, ``feed_tph.<mill>``, ``holdup_t.<mill>``) and each stream
+(``p80_mm.<stream>``, ``rate_tph.<stream>``).  A few aliases
 of the report's keys are accepted (``net_power_kw``, ``power_kW``, ``filling_fraction``,
 ``specific_energy_kWh_per_t``, ``p80_mm`` for the blend's).
 
