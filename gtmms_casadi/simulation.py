@@ -219,8 +219,9 @@ class SimulationResult:
             return prod.sum(axis=1)
         return prod[:, self.model.layout.component_index(component)]
 
-    def mass_balance_error(self) -> float:
-        """max over time and components of |dHold - (in - out)| / max(total fed, 1 t)."""
+    def solids_held_t(self) -> np.ndarray:
+        """Solids held (t) by component over time, (N, C): the mill, a circuit's sumps and
+        its other mills."""
         h = self.outputs["holdup_t"].sum(axis=2)          # (N, C)
         L = self.model.layout
         if "sump_solids" in L.state:
@@ -230,6 +231,11 @@ class SimulationResult:
         for name in L.units:
             # the circuit's other mills hold solids too (by component: their states)
             h = h + _unit_holdup_by_component(self.model, self.x, name)
+        return h
+
+    def mass_balance_error(self) -> float:
+        """max over time and components of |dHold - (in - out)| / max(total fed, 1 t)."""
+        h = self.solids_held_t()
         change = h - h[0]
         net = self.cumulative_feed_t - self.cumulative_product_t
         scale = max(float(np.max(self.cumulative_feed_t)), 1.0)
