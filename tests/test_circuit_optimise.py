@@ -180,3 +180,27 @@ def test_cli_unit_setting_errors_exit_2(capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "--screen-cut screen" in err and "allowed range" in err and "8:200" in err
+
+
+def test_cli_options_make_the_circuit_spec():
+    """[NAME=]VALUE options: the config's own mill without a name, any unit by its name."""
+    from gtmms_casadi.cli import build_parser
+    from ocp.cli import spec_from_args
+
+    args = build_parser().parse_args([
+        "optimise", str(SABC), "--power-max", "4000", "--power-max", "ball_mill=5000",
+        "--filling-max", "sag=0.38", "--speed-bounds", "0.7:0.8",
+        "--speed-bounds", "ball_mill=0.65:0.8", "--crusher-setting", "6:16",
+        "--screen-cut", "screen=8:20", "--water-bounds", "sump=300:700"])
+    spec = spec_from_args(args)
+    assert spec.power_max_kw == 4000.0 and spec.mill_power_max_kw == {"ball_mill": 5000.0}
+    assert spec.mill_filling_max == {"sag": 0.38} and spec.filling_max == 0.4
+    assert spec.speed_bounds == (0.7, 0.8)
+    assert spec.mill_speed_bounds == {"ball_mill": (0.65, 0.8)}
+    assert spec.crusher_setting_bounds == {None: (6.0, 16.0)}
+    assert spec.screen_cut_bounds == {"screen": (8.0, 20.0)}
+    assert spec.water_bounds == {"sump": (300.0, 700.0)}
+    twice = build_parser().parse_args(["optimise", str(SABC), "--screen-cut", "8:20",
+                                       "--screen-cut", "9:20"])
+    with pytest.raises(InputError, match="--screen-cut: the unnamed value given twice"):
+        spec_from_args(twice)
