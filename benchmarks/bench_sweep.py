@@ -115,8 +115,13 @@ def _methods_in_process(ctx, tasks, repeats: int) -> None:
     from collections import Counter
 
     from gtmms_casadi.steady_state import SteadyStateSolver
+    from gtmms_casadi.sweep import runner
     from gtmms_casadi.sweep.runner import _ENGINES, run_chunk
 
+    # every structural group's engine kept (the worker's cache holds CACHE_SIZE = 3, and a
+    # sweep of 4 groups would rebuild a model, ~5 s, at each change of group: a build
+    # timed, and the swapped solvers lost)
+    runner.CACHE_SIZE = max(runner.CACHE_SIZE, 1000)
     for ids, values, coords in tasks:      # every engine built before the clock starts
         run_chunk(ctx, ids, values, coords)
     solvers = {key: {"newton": e.solver, "ipopt": SteadyStateSolver(e.model, method="ipopt")}

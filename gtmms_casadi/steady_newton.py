@@ -33,9 +33,14 @@ or less (the chord method while it converges fast), and the Jacobian is evaluate
 the current iterate otherwise, or when a step taken with old factors finds no decrease.  On
 LKAB (24 classes) a cold solve takes 9 steps with 2 Jacobians instead of 4 with 4.
 
-Line search: backtracking (Armijo, sufficient decrease 1e-4) on the 2-norm of the scaled
-residual F_i / max(|w_i|, floor) (the row scaling of the IPOPT path: a hold-up balance per
-t of that hold-up, 1/h), the scale frozen at the current iterate; every trial point is
+Line search: backtracking by halving with Deuflhard's natural monotonicity test (Deuflhard,
+"Newton Methods for Nonlinear Problems", Springer 2004, sec. 3.3): a trial w + lam dw is
+taken if the simplified correction J^-1 F(trial) with the same factors is shorter than
+(1 - lam/4) times dw, both in the variables scaled by max(|w_i|, floor) (t of each hold-up;
+the scale of the IPOPT path), frozen at the current iterate.  The test is invariant to how
+the rows are scaled; the scaled residual norm is not, and with it a full step from a
+circuit's previous steady state was cut to 1/8 for a dozen iterations (a near-empty class's
+balance per t of its hold-up weighs a million times a full class's).  Every trial point is
 projected onto w >= 0 (the hold-ups and aggregates are non-negative, as the IPOPT path's
 bounds keep them).  Convergence: max scaled residual <= :data:`NEWTON_TOL`; failure
 (returned, never raised: the caller falls back to IPOPT and says so) when the residual is not
@@ -63,11 +68,10 @@ NEWTON_TOL = 1e-10
 MAX_NEWTON_ITERATIONS = 30
 #: Smallest step length of the line search before the path gives up (5 halvings).
 MIN_STEP = 1.0 / 32.0
-#: Armijo's sufficient-decrease constant.
-ARMIJO = 1e-4
 #: A factorised Jacobian is kept for the next step after a full step that cut the scaled
 #: residual norm to this fraction or less (module docstring: "Jacobian reuse").
 REUSE_RATIO = 0.25
+
 
 
 class BufferedFunction:
@@ -190,16 +194,23 @@ def _factorise(jac: sp.csc_matrix):
             return None
 
 
-def _line_search(system, w, dw, f_norm, scale, u, p):
-    """Backtracking on the projected step (module docstring): (w, F, step length) of the
-    accepted trial, or None below :data:`MIN_STEP`."""
+def _line_search(system, jac, w, dw, scale, u, p, floor, tol):
+    """Backtracking by halving on the projected step with the natural monotonicity test
+    (module docstring): (w, F, step length) of the accepted trial, or None below
+    :data:`MIN_STEP`.  ``jac``: the factors that gave dw.  A trial already converged (max
+    scaled residual <= ``tol``) is taken whatever the test says: at rounding level the
+    corrections are noise."""
     lam = 1.0
+    step_norm = float(np.linalg.norm(dw / scale))
     while lam >= MIN_STEP:
         trial = np.maximum(w + lam * dw, 0.0)
         f_t = system.values(trial, u, p)
-        norm_t = float(np.linalg.norm(f_t / scale))
-        if np.isfinite(norm_t) and norm_t <= (1.0 - ARMIJO * lam) * f_norm:
-            return trial, f_t, lam
+        if np.all(np.isfinite(f_t)):
+            if float(np.max(np.abs(f_t / np.maximum(np.abs(trial), floor)))) <= tol:
+                return trial, f_t, lam
+            bar = float(np.linalg.norm(jac.step(f_t) / scale))
+            if np.isfinite(bar) and bar <= (1.0 - 0.25 * lam) * step_norm:
+                return trial, f_t, lam
         lam *= 0.5
     return None
 
@@ -216,6 +227,10 @@ class _Jacobian:
         self.lu = _factorise(self.system.matrix(w, self.u, self.p))
         self.fresh, self.evaluations = True, self.evaluations + 1
         return self.lu is not None
+
+    def step(self, f) -> np.ndarray:
+        """The (simplified) Newton step -J^-1 F with the kept factors."""
+        return self.lu.solve(-f)
 
 
 def newton_solve(system: LiftedSystem, w0, u, p, floor,
@@ -246,8 +261,8 @@ def newton_solve(system: LiftedSystem, w0, u, p, floor,
             if jac.lu is None or (jac.stale and not jac.fresh):
                 if not jac.refresh(w):
                     return NewtonResult(w, False, it, res, "the Jacobian is singular")
-            dw = jac.lu.solve(-f)
-            step = _line_search(system, w, dw, norm, scale, u, p) \
+            dw = jac.step(f)
+            step = _line_search(system, jac, w, dw, scale, u, p, floor, tol) \
                 if np.all(np.isfinite(dw)) else None
             if step is None and jac.fresh:
                 return NewtonResult(w, False, it, res, "the line search stalled at max "
