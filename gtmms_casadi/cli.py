@@ -364,7 +364,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sensitivity-outputs", action="append", metavar="NAME[,NAME...]",
                    help="outputs to differentiate (e.g. power_kw, p80_mm.blend, "
                         "holdup_t.silicate, passing_percent.blend@0.4; default: power, "
-                        "specific energy, filling, hold-ups and P80s)")
+                        "specific energy, filling, hold-ups and P80s; on a circuit also "
+                        "power_kw.<mill>, filling.<mill>, p80_mm.<stream>, "
+                        "rate_tph.<stream>)")
     add_output_arguments(s, "product size distributions and mill contents by segment")
     s.set_defaults(func=cmd_steady)
     r = subcommand(sub, "simulate", "dynamic simulation with SUNDIALS IDAS",
