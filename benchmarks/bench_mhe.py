@@ -5,6 +5,7 @@ on one recorded measurement sequence.
         [--horizon 6] [--substeps 2] [--max-iter 3] [--scenario silicate_ramp]
         [--ramp-start-h 0.5] [--ramp-end-h 2.5] [--feed-step 0.05] [--feed-period 6]
         [--seed 6] [--noise 1] [--feed-from STUDY.json] [--no-ekf] [--json PATH]
+        [--mhe-options JSON]
 
 1. Records the plant (the config's full model, IDAS as in ocp.closed_loop): from the
    scenario's initial steady state (feed feed0, share share_start), ``--samples`` samples of
@@ -21,7 +22,9 @@ on one recorded measurement sequence.
    model, prior = the initial steady state, d0 = 0, ``--horizon`` samples) and runs both on
    the same sequence (first measurement by ``update`` at the prior's time, then ``step``).
 3. Prints build time (the MHE's also on a fresh MillModel, whose structured Jacobian it then
-   builds first), update time (median, max), Gauss-Newton iterations, and the estimate
+   builds first), update time (median, max; wall, and the process's CPU time, less inflated
+   when other jobs share the cores), Gauss-Newton iterations, the MHE's implicit-Euler
+   Jacobians and residuals evaluated over the run, and the estimate
    error against the plant's true state: total hold-up (t), hold-up of the hard component
    (t), share (fraction); RMS and max over all samples and over the last half.
 """
@@ -89,18 +92,27 @@ def record(model, sc, samples, feed_step, feed_period, seed, noise=1.0, feeds=No
 def run_estimator(est, rec):
     """First measurement by update (the prior's time), then one step per sample."""
     planned = rec["planned"]
-    xs, ds, ts, its, ok = [], [], [], [], []
+    xs, ds, ts, cpu, its, ok = [], [], [], [], [], []
+    stats = getattr(getattr(est, "stepper", None), "stats", None)
+    s0 = dict(stats) if stats is not None else {}
     est.update(rec["y"][0], rec["feed"][0], planned)
     xs.append(est.x.copy())
     ds.append(est.d)
     for k in range(1, len(rec["y"])):
+        c0 = time.process_time()
         es = est.step(rec["y"][k], rec["feed"][k], planned)
+        cpu.append(time.process_time() - c0)
         xs.append(es.x.copy())
         ds.append(es.d)
         ts.append(es.update_s)
         its.append(es.extra.get("iterations", 0))
         ok.append(es.extra.get("success", True))
-    return {"x": xs, "d": ds, "update_s": ts, "iterations": its, "success": ok}
+    # the implicit-Euler core's counts over the run (the MHE's; none for the EKF)
+    counts = ({k: stats[k] - s0.get(k, 0) for k in ("jacobians", "residuals",
+                                                     "newton_iterations")}
+              if stats is not None else {})
+    return {"x": xs, "d": ds, "update_s": ts, "cpu_s": cpu, "iterations": its, "success": ok,
+            "counts": counts}
 
 
 def errors(model, rec, run, hard):
@@ -130,6 +142,8 @@ def main(argv=None):
     ap.add_argument("--horizon", type=int, default=6)
     ap.add_argument("--substeps", type=int, default=None)
     ap.add_argument("--max-iter", type=int, default=None)
+    ap.add_argument("--mhe-options", default=None, metavar="JSON",
+                    help='MHEOptions fields, e.g. \'{"jacobian_reuse": 0.01}\'')
     ap.add_argument("--ramp-start-h", type=float, default=0.5)
     ap.add_argument("--ramp-end-h", type=float, default=2.5)
     ap.add_argument("--feed-step", type=float, default=0.05)
@@ -187,14 +201,17 @@ def main(argv=None):
         opts["substeps"] = a.substeps
     if a.max_iter is not None:
         opts["max_iter"] = a.max_iter
+    if a.mhe_options:
+        opts.update(json.loads(a.mhe_options))
     t0 = time.perf_counter()
     mhe = MovingHorizonEstimator(model, rec["x0"], 0.0, rec["dt"], horizon_samples=a.horizon,
                                  options=opts, **kw)
     runs.append((f"MHE (N={a.horizon})", mhe, time.perf_counter() - t0))
-    print(f"| estimator | build (s) | update median (s) | update max (s) | GN iterations "
-          f"(median/max) | hold-up total err RMS / max (t) | {rec['component']} hold-up err "
-          f"RMS / max (t) | share err RMS / max | share err RMS, last half | failures |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print(f"| estimator | build (s) | update median (s) | update max (s) | CPU median / max "
+          f"(s) | GN iterations (median/max) | Jacobians / residuals | hold-up total err RMS "
+          f"/ max (t) | {rec['component']} hold-up err RMS / max (t) | share err RMS / max | "
+          f"share err RMS, last half | failures |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, est, build in runs:
         r = run_estimator(est, rec)
         e = errors(model, rec, r, rec["component"])
@@ -202,8 +219,12 @@ def main(argv=None):
         it = np.array(r["iterations"])
         fails = int(np.sum(~np.array(r["success"], dtype=bool)))
         ec = e[f"holdup_{rec['component']}_t"]
+        cpu = np.array(r["cpu_s"])
+        c = r["counts"]
+        counts = f"{c['jacobians']} / {c['residuals']}" if c else "-"
         print(f"| {name} | {build:.2f} | {np.median(ts):.3f} | {np.max(ts):.3f} | "
-              f"{np.median(it):.0f}/{np.max(it)} | "
+              f"{np.median(cpu):.3f} / {np.max(cpu):.3f} | "
+              f"{np.median(it):.0f}/{np.max(it)} | {counts} | "
               f"{e['holdup_total_t']['rms']:.2f} / {e['holdup_total_t']['max']:.2f} | "
               f"{ec['rms']:.2f} / {ec['max']:.2f} | "
               f"{e['share']['rms']:.4f} / {e['share']['max']:.4f} | "
@@ -211,6 +232,7 @@ def main(argv=None):
         out["estimators"][name] = {"build_s": build, "update_s": r["update_s"],
                                    "update_median_s": float(np.median(ts)),
                                    "update_max_s": float(np.max(ts)),
+                                   "cpu_s": r["cpu_s"], "counts": r["counts"],
                                    "iterations": r["iterations"], "failures": fails,
                                    "errors": e, "d": r["d"]}
     out["true_share"] = rec["share"]

@@ -3,7 +3,7 @@
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_mpc.py [CONFIG]
         [--scenario silicate_ramp] [--states 12] [--start-h 1.0] [--every 1]
         [--qp qpoases,daqp,...] [--skip-ipopt] [--closed-loop] [--rti] [--hours H]
-        [--set KEY=VALUE ...] [--step-time [--tight T]]
+        [--set KEY=VALUE ...] [--step-time [--tight T] [--variants A,B,...]]
 
 1. Records controller inputs: the scenario's closed loop (plant, noisy measurements, EKF;
    ocp.closed_loop) with the condensed controller; from ``--start-h`` on, every ``--every``
@@ -20,12 +20,13 @@
    times.  ``--set`` overrides scenario fields (e.g. a variant whose limits the refitted
    LKAB model can meet: ``--set feed0_tph=340 --set p80_max_mm=1.1``).
 5. ``--step-time``: the step time of the condensed controller over the states of the whole
-   scenario loop (every sample, the first one cold as in the loop), today's controller
-   (``CondensedOptions`` defaults) against the one before the step-time work (issue 21:
-   ``jacobian_reuse=None, carry_correction=False``, the code of commit 866eb9e), each with
-   its own warm start, timed alternately state by state (the order swapped every state):
-   p50, p95 and max of the converged steps, the SQP iterations, Jacobians and residuals
-   evaluated, and the largest difference of the first moves where both converged.
+   scenario loop (every sample, the first one cold as in the loop), for the controllers of
+   ``--variants`` (:data:`STEP_TIME_VARIANTS`; default the options at the start of the
+   second step-time session against today's with the compiled residual), each with its
+   own warm start, timed alternately state by state (the order swapped every state): p50,
+   p95 and max of the converged steps in wall and CPU time, the SQP iterations, Jacobians
+   and residuals evaluated, and the largest difference of the first moves where both
+   converged.
    ``--tight T``: the same with ``tol_feed_tph = T`` for both (the moves' agreement at a
    tighter stopping test).  docs/mpc.md, "Step time".
 """
@@ -213,9 +214,17 @@ def closed_loops(loop, sc, skip_ipopt, rti):
               flush=True)
 
 
-#: The controllers --step-time compares: CondensedOptions overrides.
-STEP_TIME_VARIANTS = {"before (866eb9e)": {"jacobian_reuse": None, "carry_correction": False},
-                      "today": {}}
+#: The controllers --step-time can compare (CondensedOptions overrides; ``--variants``
+#: picks them, the first is the reference of the moves' differences): "session start" the
+#: options at the start of the second step-time session (commit 1faca79: Newton to 1e-9,
+#: the residual in CasADi's virtual machine), "before (866eb9e)" those before the first one,
+#: "today" the defaults, "today+jit" the defaults with the residual compiled by gcc.
+STEP_TIME_VARIANTS = {"session start": {"newton_tol": 1e-9},
+                      "before (866eb9e)": {"jacobian_reuse": None, "carry_correction": False,
+                                           "newton_tol": 1e-9},
+                      "today": {}, "today+jit": {"jit": True}}
+#: the default --variants
+DEFAULT_VARIANTS = "session start,today+jit"
 
 
 def record_loop(loop, sc):
@@ -258,11 +267,22 @@ def _residual_ms(mpc, call):
     return (time.process_time() - c0) / 500 * 1e3
 
 
-def compare_step_time(loop, calls, tight=None):
+def compare_step_time(loop, calls, tight=None, variants=DEFAULT_VARIANTS):
     """The step-time comparison (module docstring, 5.): one line per controller."""
     extra = {} if tight is None else {"tol_feed_tph": tight}
-    ctl = {name: loop.build_mpc(controller="condensed", options={**opts, **extra})
-           for name, opts in STEP_TIME_VARIANTS.items()}
+    names = [n.strip() for n in variants.split(",") if n.strip()]
+    unknown = [n for n in names if n not in STEP_TIME_VARIANTS]
+    if unknown or not names:
+        raise SystemExit(f"--variants: unknown {unknown}; known: {list(STEP_TIME_VARIANTS)}")
+    ctl = {}
+    for name in names:
+        t0 = time.perf_counter()
+        ctl[name] = loop.build_mpc(controller="condensed",
+                                   options={**STEP_TIME_VARIANTS[name], **extra})
+        jit = ctl[name].predictor.core.jit_libraries
+        print(f"  {name}: build {time.perf_counter() - t0:.1f} s"
+              + "".join(f"; {r['function']} compiled by gcc in {r['compile_s']:.1f} s"
+                        + (" (cached)" if r["cached"] else "") for r in jit), flush=True)
     for mpc in ctl.values():
         mpc.reset()                     # the loop's first step is cold
     load = os.getloadavg()[0]
@@ -308,6 +328,9 @@ def main(argv=None):
     ap.add_argument("--step-time", action="store_true",
                     help="step time over every state of the loop, against the former path")
     ap.add_argument("--tight", type=float, help="--step-time also with this tol_feed_tph")
+    ap.add_argument("--variants", default=DEFAULT_VARIANTS,
+                    help="--step-time: comma list of controllers, the first the reference "
+                    f"({', '.join(STEP_TIME_VARIANTS)})")
     ap.add_argument("--hours", type=float, help="closed-loop length (default: the scenario's)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a scenario field, e.g. --set p80_max_mm=1.1 (repeatable)")
@@ -342,9 +365,9 @@ def main(argv=None):
         calls = record_loop(loop, sc)
         print(f"recorded the controller inputs of {len(calls)} samples "
               f"({time.perf_counter() - t0:.0f} s)", flush=True)
-        compare_step_time(loop, calls)
+        compare_step_time(loop, calls, variants=a.variants)
         if a.tight is not None:
-            compare_step_time(loop, calls, a.tight)
+            compare_step_time(loop, calls, a.tight, variants=a.variants)
     if a.closed_loop:
         if a.hours:
             loop.sc = sc.with_(hours=a.hours)

@@ -81,7 +81,10 @@ Measured on examples/lkab_ka2.toml (294 states, 32 lifted; N = 6, 5-min samples,
 defaults; ``OPENBLAS_NUM_THREADS=1 python benchmarks/bench_mhe.py``, 30 samples of the
 silicate ramp with the feed square-waved +-5 %, against the EKF on the same noisy data):
 build 0.24 s (0.54 s on a fresh model, with its first ``dae_jacobian``; the EKF 4.5-5.5 s);
-update median 0.08-0.10 s, max 0.13-0.21 s (EKF 0.11 s); 1-2 Gauss-Newton iterations.
+update median 0.08-0.10 s, max 0.13-0.21 s (EKF 0.11 s); 1-2 Gauss-Newton iterations
+(before the Jacobian reuse of ``MHEOptions.jacobian_reuse``: with it, at load ~10, CPU
+0.079 / 0.119 s median / max per update against 0.152 / 0.261 s, 13 instead of 34
+Jacobians per update).
 Errors against the plant (RMS): total hold-up 0.55 t (EKF 0.53 t), silicate hold-up 1.46 t
 (1.44 t), share 0.021 (0.021).  With the feed moves of the MPC (``--feed-from`` a
 closed-loop run: feed cut from 453 to 313 t/h in the first half hour) 0.81 t, 2.9 t and
@@ -116,7 +119,7 @@ from gtmms_casadi.interrupt import interruptible, raise_if_interrupted
 from gtmms_casadi.mill import MillModel
 from gtmms_casadi.simulation import Simulator
 
-from .implicit_euler import Evaluator, ImplicitEulerStep
+from .implicit_euler import Evaluator, ImplicitEulerStep, NewtonStep
 from .outcome import StepOutcome
 from .kalman import DEFAULT_SIGMAS, MEASUREMENTS, EstimatorStep, measurement_function, \
     share_inputs
@@ -146,10 +149,21 @@ class MHEOptions:
         found no decrease); with False that is a failed update.
     armijo, min_step: the line search's sufficient-decrease fraction and smallest step.
     newton_tol, newton_max_iter: max |G| (scaled residual) of a converged implicit-Euler
-        step; Newton iterations per step.
+        step (1e-8; 1e-9 before issue 21's step-time work); Newton iterations per step.
     sensitivity_tol: the sensitivities (adjoint sweep, arrival-cost update) use the step
         Jacobian of Newton's last evaluation; when Newton moved the scaled unknowns by more
         than this since then, it is re-evaluated at the solution (0: always exact).
+        Default 0.05 (before issue 21's step-time work 1e-4, with ``jacobian_reuse`` None
+        and ``newton_tol`` 1e-9: on LKAB, benchmarks/bench_mhe.py, 30 samples, 404 instead
+        of 1022 Jacobians, CPU per update 0.079 / 0.119 s median / max against 0.152 /
+        0.261 s, the estimates' errors the same to the printed digits).
+    jacobian_reuse: Newton of a trial window's step starts from the factorised Jacobian of
+        the same step of the window the trial is linearised about when its first-order
+        guess lies within this distance of that Jacobian's point (max norm of the scaled
+        unknowns; :meth:`estimation.implicit_euler.ImplicitEulerStep.reusable`, the
+        condensed MPC's ``jacobian_reuse``), instead of a new Jacobian at the guess; the
+        LU then counts as stale for the sensitivities by ``sensitivity_tol`` as any
+        other.  None: a new Jacobian at every trial step's guess.  Default 0.05.
     """
 
     substeps: int = 3
@@ -158,9 +172,10 @@ class MHEOptions:
     accept_unconverged: bool = True
     armijo: float = 1e-2
     min_step: float = 1.0 / 16
-    newton_tol: float = 1e-9
+    newton_tol: float = 1e-8
     newton_max_iter: int = 40
-    sensitivity_tol: float = 1e-4
+    sensitivity_tol: float = 0.05
+    jacobian_reuse: float | None = 0.05
 
     def __post_init__(self):
         for name in ("substeps", "max_iter", "newton_max_iter"):
@@ -171,6 +186,8 @@ class MHEOptions:
         check.non_negative(self.tol, "MHE option tol")
         check.positive(self.newton_tol, "MHE option newton_tol")
         check.non_negative(self.sensitivity_tol, "MHE option sensitivity_tol")
+        if self.jacobian_reuse is not None:
+            check.positive(self.jacobian_reuse, "MHE option jacobian_reuse")
         check.in_range(self.armijo, "MHE option armijo", 0.0, 0.5, open_low=True,
                        open_high=True)
         check.in_range(self.min_step, "MHE option min_step", 0.0, 1.0, open_low=True)
@@ -218,16 +235,17 @@ class _StepModel:
         y, hx, hs = self._meas(xs, v)
         return y.copy(), hx.reshape(len(y), self.nx, order="F").copy(), hs.copy()
 
-    def solve(self, w0, xp, v):
+    def solve(self, w0, xp, v, lu0=None):
         """Newton on G(w; xp, v) = 0 from w0 (:meth:`ImplicitEulerStep.solve`): (w, lu,
         stale) with lu the factorised dG/dw of the last Jacobian evaluation, and stale True
         when Newton moved w by more than ``sensitivity_tol`` since (the caller re-evaluates
         it at w before using it for sensitivities, :meth:`MovingHorizonEstimator._lu`: not
-        for rejected trials)."""
-        st = self.core.solve(w0, xp, v)
+        for rejected trials), and the (point, inputs) of that LU; ``lu0``: a
+        :class:`~estimation.implicit_euler.NewtonStep` whose LU starts Newton."""
+        st = self.core.solve(w0, xp, v, lu0)
         stale = (not st.at_solution
                  and np.max(np.abs(st.w - st.w_lu)) > self.sensitivity_tol)
-        return st.w, st.lu, stale
+        return st.w, st.lu, stale, (st.w_lu, st.v_lu)
 
 
 @dataclass
@@ -246,6 +264,8 @@ class _Window:
     HX: np.ndarray
     HS: np.ndarray
     f: float = float("nan")
+    #: per step the (scaled point, inputs) its LU was evaluated at (None: not known)
+    at: list | None = None
 
 
 class MovingHorizonEstimator:
@@ -404,7 +424,7 @@ class MovingHorizonEstimator:
         nx, M, n = self.nx, self.options.substeps, len(self._points)
         st = self.stepper
         d = theta[nx:]
-        W, LU, GS, stale = [], [], [], []
+        W, LU, GS, stale, at = [], [], [], [], []
         Y = np.empty((n, len(MEASUREMENTS)))
         HX = np.empty((n, len(MEASUREMENTS), nx))
         HS = np.empty((n, len(MEASUREMENTS)))
@@ -412,6 +432,7 @@ class MovingHorizonEstimator:
             k = reuse * M
             W, LU, GS = list(base.W[:k]), list(base.LU[:k]), list(base.GS[:k])
             stale = list(base.stale[:k])
+            at = list(base.at[:k]) if base.at is not None else [None] * k
             Y[:reuse + 1], HX[:reuse + 1], HS[:reuse + 1] = (base.Y[:reuse + 1],
                                                              base.HX[:reuse + 1],
                                                              base.HS[:reuse + 1])
@@ -437,16 +458,33 @@ class MovingHorizonEstimator:
                     w0 = W[-1]
                 else:
                     w0 = st.initial_w(xp, v)
-                w, lu, old = st.solve(w0, xp, v)
+                lu0 = self._reusable(base, i, w0, v)
+                w, lu, old, point = (st.solve(w0, xp, v) if lu0 is None
+                                     else st.solve(w0, xp, v, lu0))
                 W.append(w)
                 LU.append(lu)
                 stale.append(old)
+                at.append(point)
                 GS.append(None)
                 xp = w[:nx]
             Y[j], HX[j], HS[j] = st.measure(xp, v)
-        win = _Window(theta=theta.copy(), W=W, LU=LU, stale=stale, GS=GS, Y=Y, HX=HX, HS=HS)
+        win = _Window(theta=theta.copy(), W=W, LU=LU, stale=stale, GS=GS, Y=Y, HX=HX, HS=HS,
+                      at=at)
         win.f = self._cost(win)
         return win
+
+    def _reusable(self, base: _Window | None, i: int, w0, v):
+        """Base's LU of step i as a Newton start for a step from w0 at v
+        (``jacobian_reuse``, :meth:`ImplicitEulerStep.reusable`), or None."""
+        tol = self.options.jacobian_reuse
+        if (tol is None or base is None or base.at is None or i >= len(base.W)
+                or base.at[i] is None):
+            return None
+        w_lu, v_lu = base.at[i]
+        cand = NewtonStep(w=base.W[i], lu=base.LU[i], w_lu=w_lu, at_solution=False,
+                          iterations=0, jacobians=0, residual=0.0, projections=0,
+                          v_lu=v_lu)
+        return cand if self.stepper.core.reusable(cand, w0, v, tol) else None
 
     def _lu(self, win: _Window, i: int):
         """The LU factors of step i's Jacobian, at its solution (within sensitivity_tol)."""
@@ -454,8 +492,11 @@ class MovingHorizonEstimator:
             nx, M = self.nx, self.options.substeps
             j = i // M + 1
             xp = win.W[i - 1][:nx] if i > 0 else win.theta[:nx]
-            win.LU[i] = self.stepper.jacobian(win.W[i], xp, self._v(j, win.theta[nx + j]))[0]
+            v = self._v(j, win.theta[nx + j])
+            win.LU[i] = self.stepper.jacobian(win.W[i], xp, v)[0]
             win.stale[i] = False
+            if win.at is not None:
+                win.at[i] = (win.W[i], np.array(v, dtype=float))
         return win.LU[i]
 
     def _measured(self):
@@ -661,7 +702,8 @@ class MovingHorizonEstimator:
         theta = np.concatenate([x1, d[1:]])
         self._win = _Window(theta=theta, W=win.W[M:], LU=win.LU[M:], stale=win.stale[M:],
                             GS=win.GS[M:],
-                            Y=win.Y[1:], HX=win.HX[1:], HS=win.HS[1:])
+                            Y=win.Y[1:], HX=win.HX[1:], HS=win.HS[1:],
+                            at=win.at[M:] if win.at is not None else None)
 
     # ------------------------------------------------------------------ updating
     def _predict(self, x, d, feed, share_planned):
