@@ -47,7 +47,7 @@ def energy_based_rate(power_kw, specific_energy_kwh_t, efficiency=1.0):
 
 def energy_based_specific_rate(component_power_kw, holdup_t, weights, specific_energy_kwh_t,
                                efficiency=1.0, breaks=None, guard_t=1e-9,
-                               absorption_denominator=None):
+                               absorption_denominator=None, *, checked: bool = True):
     """Specific breakage rate s_i = eta P_c w_i / (E_i sum_j w_j m_j) (1/h) of one component.
 
     The component absorbs ``component_power_kw`` (kW); class i takes the share
@@ -58,9 +58,10 @@ def energy_based_specific_rate(component_power_kw, holdup_t, weights, specific_e
     ``absorption_denominator``: sum_j w_j m_j when the caller already has it (the mill model
     lifts it to an algebraic variable); ``holdup_t`` is then not used.
     """
-    check.non_negative(component_power_kw, "component_power_kw", "kW")
-    check.positive(specific_energy_kwh_t, "specific_energy_kwh_t", "kWh/t")
-    check.positive(efficiency, "efficiency")
+    if checked:
+        check.non_negative(component_power_kw, "component_power_kw", "kW")
+        check.positive(specific_energy_kwh_t, "specific_energy_kwh_t", "kWh/t")
+        check.positive(efficiency, "efficiency")
     w = weights if is_casadi(weights) else np.asarray(weights, dtype=float)
     n = length(w)
     if breaks is None:
@@ -72,7 +73,8 @@ def energy_based_specific_rate(component_power_kw, holdup_t, weights, specific_e
         specific_energy_kwh_t * denom)
 
 
-def austin_selection(x_mm, a_per_h, alpha, mu_mm, big_lambda, breaks=None):
+def austin_selection(x_mm, a_per_h, alpha, mu_mm, big_lambda, breaks=None,
+                     *, checked: bool = True):
     """Austin's specific rate of breakage s_i = a x^alpha / (1 + (x/mu)^Lambda) (1/h).
 
     Austin, Klimpel and Luckie (1984), Process Engineering of Size Reduction: Ball Milling,
@@ -84,11 +86,12 @@ def austin_selection(x_mm, a_per_h, alpha, mu_mm, big_lambda, breaks=None):
     sink) zeroes the sink.  Parameters may be CasADi symbols.
     """
     x = np.asarray(x_mm, dtype=float)
-    check.positive(x, "x_mm", "mm")
-    check.positive(a_per_h, "a_per_h", "1/h")
-    check.finite(alpha, "alpha")
-    check.positive(mu_mm, "mu_mm", "mm")
-    check.non_negative(big_lambda, "big_lambda")
+    if checked:
+        check.positive(x, "x_mm", "mm")
+        check.positive(a_per_h, "a_per_h", "1/h")
+        check.finite(alpha, "alpha")
+        check.positive(mu_mm, "mu_mm", "mm")
+        check.non_negative(big_lambda, "big_lambda")
     if breaks is None:
         breaks = np.append(np.ones(x.size - 1), 0.0)
     # written through exp/log so that alpha, mu and Lambda may be symbols

@@ -37,6 +37,7 @@ import numpy as np
 from .config_reader import MAX_CLASSES, read_text_file  # noqa: F401  (public here too)
 from .config_reader import _as_number, _check_decreasing, _sieves, _Table
 from .errors import ConfigError, InputError
+from .sizes import SizeClasses
 
 #: Speeds (fraction of critical) at which each power sub-model is defined over the whole
 #: filling range the solvers admit, J in [0, 0.6] (``steady_state.MAX_FILLING``), as
@@ -104,11 +105,13 @@ class PowerConfig:
     #: one cone end's length and the trunnion diameter inside liners (m), GTMMS III Table 2
     cone_length_m: float = 0.0
     trunnion_diameter_m: float = 0.0
-    #: the mill's inside-liner dimensions (:class:`gtmms_casadi.power.MillDimensions`) and
-    #: the power model's keyword options (``k``; ``K``, ``A``), validated with the config
+    #: the mill's inside-liner dimensions (:class:`gtmms_casadi.power.MillDimensions`), the
+    #: power model's keyword options (``k``; ``K``, ``A``) and the power model itself
+    #: (:class:`gtmms_casadi.power.PowerModel`), made and checked with the config
     #: (:func:`_power_model_of`) so that the model's build checks nothing
     dimensions: object = None
     model_options: dict = field(default_factory=dict)
+    power_model: object = field(default=None, repr=False, compare=False)
 
 
 @dataclass(frozen=True)
@@ -164,6 +167,9 @@ class MillConfig:
     #: max_filling, p80_max_mm (mm), max_power_kw (kW), feed_min_tph, feed_max_tph (t/h);
     #: empty without the section
     limits: dict = field(default_factory=dict)
+    #: the size classes of ``sieves_mm`` (:class:`gtmms_casadi.sizes.SizeClasses`), made and
+    #: checked with the config
+    size_classes: object = field(default=None, repr=False, compare=False)
 
     @property
     def component_names(self) -> list[str]:
@@ -284,7 +290,7 @@ def _power_model_of(power: PowerConfig, mill: MillGeometry) -> PowerConfig:
     also takes the ball filling and density), all checked here, at reading."""
     import dataclasses
 
-    from .power import MillDimensions
+    from .power import MillDimensions, make_power_model
 
     names = POWER_OPTION_KEYWORDS[power.model]
     wrong = sorted(set(power.options) - set(names))
@@ -299,7 +305,12 @@ def _power_model_of(power: PowerConfig, mill: MillGeometry) -> PowerConfig:
                               power.trunnion_diameter_m)
     except InputError as exc:
         raise ConfigError("power.trunnion_diameter_m", str(exc)) from None
-    return dataclasses.replace(power, dimensions=dims, model_options=options)
+    try:
+        model = make_power_model(power.model, dims, **options)
+    except InputError as exc:
+        raise ConfigError(f"power.{sorted(power.options)[0]}" if power.options else "power",
+                          str(exc)) from None
+    return dataclasses.replace(power, dimensions=dims, model_options=options, power_model=model)
 
 
 def _breakage(t: _Table, n: int) -> dict:
@@ -579,6 +590,7 @@ def _appearance(t: _Table, components: dict[str, ComponentConfig],
             opts["threshold_kwh_t"] = at.number("threshold_kwh_t", 0.0, low=0.0, unit="kWh/t")
         else:
             opts["matrix"] = at.matrix("matrix")
+            _check_fixed_matrix(opts["matrix"], sieves, at.key("matrix"))
         at.finish()
         out[name] = AppearanceConfig(kind, opts)
     t.finish(allowed_extra=set(components))
@@ -586,6 +598,18 @@ def _appearance(t: _Table, components: dict[str, ComponentConfig],
     if extra:
         raise ConfigError(t.key(sorted(extra)[0]), "no component of that name")
     return out
+
+
+def _check_fixed_matrix(matrix, sieves: np.ndarray, key: str) -> None:
+    """A fixed breakage matrix is n x n for the n size classes, lower triangular, its columns
+    summing to 1 and the sink's the unit vector (:class:`gtmms_casadi.appearance.matrix.
+    FixedMatrix`): checked here, not when the model is built."""
+    from .appearance.matrix import FixedMatrix
+
+    try:
+        FixedMatrix(matrix).matrix(SizeClasses(sieves))
+    except InputError as exc:
+        raise ConfigError(key, str(exc)) from None
 
 
 def _initial(t: _Table, components: list[str], segments: int, n: int) -> dict:
@@ -654,7 +678,7 @@ def parse_config(data: dict, source: str = "<dict>") -> MillConfig:
         breakage=breakage, energy=energy, transport=transport, classification=classification,
         discharge=discharge, feed=feed, components=components, appearance=appearance,
         initial=initial, matrix_rule=matrix_rule, raw=data, flowsheet=flowsheet,
-        limits=limits,
+        limits=limits, size_classes=SizeClasses(sieves),
     )
 
 
@@ -721,11 +745,32 @@ def _flowsheet(root: _Table, sieves: np.ndarray, source: str, discharge: dict,
         raise ConfigError("discharge.kind", "a batch mill (kind = 'none') discharges nothing, "
                                             "so it cannot be the mill of a circuit "
                                             "([flowsheet]); use 'grate' or 'constant'")
-    if components is not None:
-        for name, node in graph.units.items():
-            if "config" in node.parameters:
+    own = [n for n, u in graph.units.items() if u.kind == "gtmms_mill"
+           and "config" not in u.parameters]
+    for name, node in graph.units.items():
+        if "config" in node.parameters:
+            _check_unit_grid(name, node.parameters["config"], sieves, own[0] if own else None)
+            if components is not None:
                 _check_unit_components(name, node.parameters["config"], components)
     return graph
+
+
+def _grid_text(sieves) -> str:
+    return f"{len(sieves)} sieves, {sieves[0]:.4g} .. {sieves[-1]:.4g} mm"
+
+
+def _check_unit_grid(unit: str, config: "MillConfig", sieves: np.ndarray, own) -> None:
+    """Every mill of a circuit uses the circuit's size classes (its [sizes], those of the
+    configuration's own mill ``own``); no mapping between grids is made."""
+    theirs = config.sieves_mm
+    if theirs.size == sieves.size and np.allclose(theirs, sieves, rtol=1e-9, atol=0.0):
+        return
+    mill = f"mill {own!r}, " if own else ""
+    raise ConfigError(f"flowsheet.units.{unit}.config",
+                      f"unit {unit!r}: its size classes ({_grid_text(theirs)}) are not those "
+                      f"of {mill}the circuit's [sizes] ({_grid_text(sieves)}): every mill of a "
+                      f"circuit uses the same size classes (give the same [sizes]; a mapping "
+                      f"between grids is not implemented)")
 
 
 def _read_unit_mill(data: dict, source: str, key: str) -> "MillConfig":

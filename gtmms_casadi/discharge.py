@@ -47,7 +47,7 @@ FRACTION_ROUNDING = 1e-12
 # -------------------------------------------------------------------- grate classification
 
 def grate_classification(x_mm, xm_mm, xg_mm, *, pebble_port_fraction=0.0, xp_mm=None,
-                         width_ln=DEFAULT_WIDTH_LN):
+                         width_ln=DEFAULT_WIDTH_LN, checked: bool = True):
     """Grate classification: fraction of each size in the discharge-end load that leaves.
 
     Whiten/Leung form used in the JK AG/SAG model (Leung 1987, PhD thesis, University of
@@ -84,41 +84,46 @@ def grate_classification(x_mm, xm_mm, xg_mm, *, pebble_port_fraction=0.0, xp_mm=
     -------
     c per size, in [0, 1] and non-increasing in size; numpy vector or CasADi column.
     """
-    check.positive(xm_mm, "xm_mm", "mm")
-    check.positive(xg_mm, "xg_mm", "mm")
+    if checked:
+        check.positive(xm_mm, "xm_mm", "mm")
+        check.positive(xg_mm, "xg_mm", "mm")
     if not is_casadi(xm_mm, xg_mm) and float(xm_mm) >= float(xg_mm):
         raise InputError(
             f"xm_mm ({float(xm_mm)} mm) must be below the grate aperture xg_mm ({float(xg_mm)} mm)"
         )
-    check.fraction(pebble_port_fraction, "pebble_port_fraction")
+    if checked:
+        check.fraction(pebble_port_fraction, "pebble_port_fraction")
     no_ports = not is_casadi(pebble_port_fraction) and float(pebble_port_fraction) == 0.0
     if no_ports and xp_mm is None:
-        return log_polyline(x_mm, [xm_mm, xg_mm], [1.0, 0.0], width_ln)
+        return log_polyline(x_mm, [xm_mm, xg_mm], [1.0, 0.0], width_ln, checked=checked)
     if xp_mm is None:
         raise InputError("xp_mm (pebble-port size, mm) is needed when pebble_port_fraction != 0")
-    check.positive(xp_mm, "xp_mm", "mm")
+    if checked:
+        check.positive(xp_mm, "xp_mm", "mm")
     if not is_casadi(xp_mm, xg_mm) and float(xp_mm) <= float(xg_mm):
         raise InputError(
             f"xp_mm ({float(xp_mm)} mm) must be above the grate aperture xg_mm ({float(xg_mm)} mm)"
         )
-    return log_polyline(x_mm, [xm_mm, xg_mm, xp_mm], [1.0, pebble_port_fraction, 0.0], width_ln)
+    return log_polyline(x_mm, [xm_mm, xg_mm, xp_mm], [1.0, pebble_port_fraction, 0.0], width_ln,
+                        checked=checked)
 
 
 # ------------------------------------------------------------ slurry discharge relation
 
-def grate_open_area_m2(diameter_m, open_area_fraction):
+def grate_open_area_m2(diameter_m, open_area_fraction, *, checked: bool = True):
     """Total open area of the grate (m2): open_area_fraction * pi D^2 / 4.
 
     Takes the grate to cover the whole discharge end (pi D^2 / 4 with D inside the liners); we
     found no better figure for LKAB KA2 (Table 2 gives only "Grate % open area 3.80 %").
     """
-    check.positive(diameter_m, "diameter_m", "m")
-    check.in_range(open_area_fraction, "open_area_fraction", 0.0, 1.0, open_low=True)
+    if checked:
+        check.positive(diameter_m, "diameter_m", "m")
+        check.in_range(open_area_fraction, "open_area_fraction", 0.0, 1.0, open_low=True)
     return open_area_fraction * math.pi * diameter_m**2 / 4.0
 
 
 def grate_flow_constant_m3ph(open_area_m2, radial_position, speed_fraction, diameter_m,
-                             coefficient=MORRELL_STEPHENSON_COEFFICIENT):
+                             coefficient=MORRELL_STEPHENSON_COEFFICIENT, *, checked: bool = True):
     """K (m3/h) in Q = K * J_sp**2: the grate-design factor of Morrell and Stephenson (1996).
 
         K = 6100 * gamma**2.5 * A * phi**-1.38 * D**0.5
@@ -127,11 +132,12 @@ def grate_flow_constant_m3ph(open_area_m2, radial_position, speed_fraction, diam
     the grate (m2); phi: mill speed as a fraction of critical; D: mill inside diameter (m).
     Any argument may be a CasADi expression (mill speed is a control input).
     """
-    check.positive(open_area_m2, "open_area_m2", "m2")
-    check.in_range(radial_position, "radial_position", 0.0, 1.0, open_low=True)
-    check.in_range(speed_fraction, "speed_fraction", 0.0, 1.0, open_low=True)
-    check.positive(diameter_m, "diameter_m", "m")
-    check.positive(coefficient, "coefficient")
+    if checked:
+        check.positive(open_area_m2, "open_area_m2", "m2")
+        check.in_range(radial_position, "radial_position", 0.0, 1.0, open_low=True)
+        check.in_range(speed_fraction, "speed_fraction", 0.0, 1.0, open_low=True)
+        check.positive(diameter_m, "diameter_m", "m")
+        check.positive(coefficient, "coefficient")
     return (coefficient * radial_position**RADIAL_POSITION_EXPONENT * open_area_m2
             * speed_fraction**SPEED_EXPONENT * diameter_m**DIAMETER_EXPONENT)
 
@@ -200,7 +206,7 @@ def _per_component(classification, n_components: int) -> list:
 
 
 def slurry_volume_m3(hold_ups_t: Sequence, classification, solid_densities: Sequence, water_t,
-                     water_density=WATER_DENSITY):
+                     water_density=WATER_DENSITY, *, checked: bool = True):
     """Slurry volume in the discharge segment (m3): the water plus the solids the grate passes,
     each class weighted by its classification:
 
@@ -217,27 +223,30 @@ def slurry_volume_m3(hold_ups_t: Sequence, classification, solid_densities: Sequ
             f"solid_densities needs one value per component ({len(hold_ups)}), got {len(densities)}"
         )
     classes = _per_component(classification, len(hold_ups))
-    check.non_negative(water_t, "water_t", "t")
-    check.positive(water_density, "water_density", "t/m3")
+    if checked:
+        check.non_negative(water_t, "water_t", "t")
+        check.positive(water_density, "water_density", "t/m3")
     volume = water_t / water_density
     for c, (m, c_i, rho) in enumerate(zip(hold_ups, classes, densities)):
-        check.non_negative(m, f"hold_ups_t[{c}]", "t")
-        check.fraction(c_i, f"classification[{c}]", tol=FRACTION_ROUNDING)
-        check.positive(rho, f"solid_densities[{c}]", "t/m3")
+        if checked:
+            check.non_negative(m, f"hold_ups_t[{c}]", "t")
+            check.fraction(c_i, f"classification[{c}]", tol=FRACTION_ROUNDING)
+            check.positive(rho, f"solid_densities[{c}]", "t/m3")
         volume = volume + total(c_i * m) / rho
     return volume
 
 
-def discharge_rate_per_h(slurry_volume, volume_m3, flow_constant_m3ph):
+def discharge_rate_per_h(slurry_volume, volume_m3, flow_constant_m3ph, *, checked: bool = True):
     """Specific discharge rate d_max = Q / V_slurry (1/h), in closed form.
 
     With J_sp = V_slurry / V (V the volume the slurry fills) the Morrell-Stephenson flow is
     Q = K V_slurry**2 / V**2, so d_max = K V_slurry / V**2: linear in the slurry hold-up, 0 (not
     0/0) at an empty mill, and smooth.
     """
-    check.non_negative(slurry_volume, "slurry_volume", "m3")
-    check.positive(volume_m3, "volume_m3", "m3")
-    check.positive(flow_constant_m3ph, "flow_constant_m3ph", "m3/h")
+    if checked:
+        check.non_negative(slurry_volume, "slurry_volume", "m3")
+        check.positive(volume_m3, "volume_m3", "m3")
+        check.positive(flow_constant_m3ph, "flow_constant_m3ph", "m3/h")
     return flow_constant_m3ph * slurry_volume / volume_m3**2
 
 
@@ -246,7 +255,8 @@ WATER_SHARE_GUARD_M3 = 1e-6
 
 
 def discharge_rate_with_pool_per_h(slurry_volume, pool_volume_m3, segment_water_m3,
-                                   total_water_m3, volume_m3, flow_constant_m3ph):
+                                   total_water_m3, volume_m3, flow_constant_m3ph,
+                                   *, checked: bool = True):
     """Specific discharge rate d_max (1/h) when a slurry pool stands in front of the grate.
 
     Morrell and Stephenson (1996) fitted Q = K J_sp^2 to mills whose slurry sat in the
@@ -267,10 +277,11 @@ def discharge_rate_with_pool_per_h(slurry_volume, pool_volume_m3, segment_water_
     hold-up, so the mass balance stays exact; without a pool (V_pool = 0) this is
     :func:`discharge_rate_per_h`; smooth, and finite at an empty mill.
     """
-    check.non_negative(slurry_volume, "slurry_volume", "m3")
-    check.non_negative(pool_volume_m3, "pool_volume_m3", "m3")
-    check.positive(volume_m3, "volume_m3", "m3")
-    check.positive(flow_constant_m3ph, "flow_constant_m3ph", "m3/h")
+    if checked:
+        check.non_negative(slurry_volume, "slurry_volume", "m3")
+        check.non_negative(pool_volume_m3, "pool_volume_m3", "m3")
+        check.positive(volume_m3, "volume_m3", "m3")
+        check.positive(flow_constant_m3ph, "flow_constant_m3ph", "m3/h")
     elsewhere = (total_water_m3 - segment_water_m3 + 0.5 * WATER_SHARE_GUARD_M3) / (
         total_water_m3 + WATER_SHARE_GUARD_M3)
     return flow_constant_m3ph * (slurry_volume + pool_volume_m3 * elsewhere) / volume_m3**2

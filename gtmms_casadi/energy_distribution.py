@@ -112,27 +112,29 @@ class DEMEnergyTable:
         """The shipped LKAB KA2 table (an assumption of shape per GTMMS III Fig 4)."""
         return cls.from_csv(DATA_DIR / "lkab_ka2_dem_energy.csv")
 
-    def interpolate(self, x_mm) -> np.ndarray:
+    def interpolate(self, x_mm, *, checked: bool = True) -> np.ndarray:
         """E at sizes x (numbers): log-log linear inside the table, flat outside it."""
         x = np.asarray(x_mm, dtype=float)
-        check.positive(x, "x_mm", "mm")
+        if checked:
+            check.positive(x, "x_mm", "mm")
         lx = np.log(self.sizes_mm[::-1])
         le = np.log(self.energy_kwh_t[::-1])
         return np.exp(np.interp(np.log(x), lx, le))
 
 
 def fine_tail_factor(x_mm, turning_mm=DEFAULT_TURNING_MM, exponent=DEFAULT_TAIL_EXPONENT,
-                     width=DEFAULT_TAIL_WIDTH):
+                     width=DEFAULT_TAIL_WIDTH, *, checked: bool = True):
     """Smooth fall-off of specific energy below the turning point (dimensionless, in (0, 1]).
 
     f(x) = exp(-q w ln(1 + exp(ln(x_t / x) / w))) ~ (x / x_t)^q for x << x_t, -> 1 for
     x >> x_t.  Our form of the paper's assumed tail (GTMMS III section 3.2, Fig 4).
     ``x_mm`` numbers; ``turning_mm`` and ``exponent`` may be CasADi symbols.
     """
-    check.positive(x_mm, "x_mm", "mm")
-    check.positive(turning_mm, "turning_mm", "mm")
-    check.non_negative(exponent, "exponent")
-    check.positive(width, "width")
+    if checked:
+        check.positive(x_mm, "x_mm", "mm")
+        check.positive(turning_mm, "turning_mm", "mm")
+        check.non_negative(exponent, "exponent")
+        check.positive(width, "width")
     z = (log(turning_mm) - np.log(np.asarray(x_mm, dtype=float))) / width
     if not is_casadi(turning_mm, exponent, width):
         softplus = np.logaddexp(0.0, z)
@@ -143,7 +145,8 @@ def fine_tail_factor(x_mm, turning_mm=DEFAULT_TURNING_MM, exponent=DEFAULT_TAIL_
 
 
 def specific_energy(x_mm, table: DEMEnergyTable, turning_mm=DEFAULT_TURNING_MM,
-                    exponent=DEFAULT_TAIL_EXPONENT, width=DEFAULT_TAIL_WIDTH, scale=1.0):
+                    exponent=DEFAULT_TAIL_EXPONENT, width=DEFAULT_TAIL_WIDTH, scale=1.0,
+                    *, checked: bool = True):
     """Specific energy per breakage event at class sizes x (kWh/t).
 
     E(x) = scale * E_DEM(max(x, x_DEM,min)) * f(x): the DEM table (log-log interpolation),
@@ -153,10 +156,11 @@ def specific_energy(x_mm, table: DEMEnergyTable, turning_mm=DEFAULT_TURNING_MM,
     otherwise; ``x_mm`` are numbers (class representative sizes).
     """
     x = np.asarray(x_mm, dtype=float)
-    check.positive(x, "x_mm", "mm")
-    check.positive(scale, "scale")
-    base = table.interpolate(np.maximum(x, table.sizes_mm[-1]))
-    factor = fine_tail_factor(x, turning_mm, exponent, width)
+    if checked:
+        check.positive(x, "x_mm", "mm")
+        check.positive(scale, "scale")
+    base = table.interpolate(np.maximum(x, table.sizes_mm[-1]), checked=checked)
+    factor = fine_tail_factor(x, turning_mm, exponent, width, checked=checked)
     return scale * (base * factor)
 
 
@@ -176,7 +180,8 @@ def class_efficiency(x_mm, sizes_mm, efficiency):
     return np.interp(np.log(np.asarray(x_mm, dtype=float)), np.log(xs[order]), ef[order])
 
 
-def absorption_weights(x_mm, density_t_m3, basis: str = "area", efficiency=None):
+def absorption_weights(x_mm, density_t_m3, basis: str = "area", efficiency=None,
+                       *, checked: bool = True):
     """Weight w_i per unit mass of class i, so that class i absorbs power in proportion
     to w_i m_i (1/t).
 
@@ -186,8 +191,9 @@ def absorption_weights(x_mm, density_t_m3, basis: str = "area", efficiency=None)
     vector, e.g. from :func:`class_efficiency`).
     """
     x = np.asarray(x_mm, dtype=float)
-    check.positive(x, "x_mm", "mm")
-    check.positive(density_t_m3, "density_t_m3", "t/m3")
+    if checked:
+        check.positive(x, "x_mm", "mm")
+        check.positive(density_t_m3, "density_t_m3", "t/m3")
     if basis == "area":
         return 1.0 / (density_t_m3 * x)
     if basis == "mass":
@@ -196,7 +202,8 @@ def absorption_weights(x_mm, density_t_m3, basis: str = "area", efficiency=None)
         if efficiency is None:
             raise InputError("absorption basis 'table' needs an efficiency per class")
         ef = np.asarray(efficiency, dtype=float)
-        check.positive(ef, "efficiency")
+        if checked:
+            check.positive(ef, "efficiency")
         if ef.shape != x.shape:
             raise InputError(f"efficiency needs {x.size} values, got {ef.size}")
         return ef

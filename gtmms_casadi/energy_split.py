@@ -55,11 +55,13 @@ def stiffness_from_youngs_modulus(youngs_modulus_gpa, poisson_ratio):
     return youngs_modulus_gpa / (1.0 - poisson_ratio)
 
 
-def _check(phi, stiffness=None):
+def _check(phi, stiffness=None, *, checked: bool = True):
     if not is_casadi(phi):
-        check.fractions_sum_to_one(phi, "phi (volumetric fractions)", tol=1e-9)
+        if checked:
+            check.fractions_sum_to_one(phi, "phi (volumetric fractions)", tol=1e-9)
     if stiffness is not None:
-        check.positive(stiffness, "stiffness", "GPa")
+        if checked:
+            check.positive(stiffness, "stiffness", "GPa")
         if length(phi) != length(stiffness):
             raise InputError(
                 f"phi and stiffness must have one entry per component; got {length(phi)} "
@@ -67,13 +69,14 @@ def _check(phi, stiffness=None):
             )
 
 
-def relative_stiffness(stiffness):
+def relative_stiffness(stiffness, *, checked: bool = True):
     """psi[c][d] = k_d / (k_c + k_d): share of a c-d collision's energy taken by c (eqs 13-16).
 
     Returns a nested list (components x components) of numbers or CasADi scalars;
     psi[c][c] = 1/2 and psi[c][d] + psi[d][c] = 1.
     """
-    check.positive(stiffness, "stiffness", "GPa")
+    if checked:
+        check.positive(stiffness, "stiffness", "GPa")
     n = length(stiffness)
     return [[stiffness[d] / (stiffness[c] + stiffness[d]) for d in range(n)] for c in range(n)]
 
@@ -90,13 +93,13 @@ def collision_probabilities(phi):
             for c in range(n)]
 
 
-def volumetric_split(phi):
+def volumetric_split(phi, *, checked: bool = True):
     """Energy split by volumetric ratio alone: S_c = phi_c (GTMMS III eq 26)."""
-    _check(phi)
+    _check(phi, checked=checked)
     return phi
 
 
-def stiffness_split(phi, stiffness):
+def stiffness_split(phi, stiffness, *, checked: bool = True):
     """Probability-based energy split ratio S_c (GTMMS III eqs 17-18, N-component form).
 
     Parameters
@@ -108,9 +111,9 @@ def stiffness_split(phi, stiffness):
     -------
     S: share of the segment's grinding energy taken by each component (sums to 1).
     """
-    _check(phi, stiffness)
+    _check(phi, stiffness, checked=checked)
     n = length(phi)
-    psi = relative_stiffness(stiffness)
+    psi = relative_stiffness(stiffness, checked=checked)
     shares = []
     for c in range(n):
         s = phi[c] * phi[c]
@@ -121,15 +124,15 @@ def stiffness_split(phi, stiffness):
     return vector(shares)
 
 
-def adjustment_factors(phi, stiffness):
+def adjustment_factors(phi, stiffness, *, checked: bool = True):
     """Energy split adjustment factor A_c = S_c / phi_c in closed form (eqs 22-23, 28-29).
 
     A_c = phi_c + sum_{d != c} 2 phi_d k_d / (k_c + k_d): finite at phi_c = 0, equal to 1 for
     every component when all stiffnesses are equal, > 1 for the softest component.
     """
-    _check(phi, stiffness)
+    _check(phi, stiffness, checked=checked)
     n = length(phi)
-    psi = relative_stiffness(stiffness)
+    psi = relative_stiffness(stiffness, checked=checked)
     factors = []
     for c in range(n):
         a = phi[c]
@@ -140,17 +143,18 @@ def adjustment_factors(phi, stiffness):
     return vector(factors)
 
 
-def split(kind: str, phi, stiffness=None):
+def split(kind: str, phi, stiffness=None, *, checked: bool = True):
     """Energy split ratios and adjustment factors by sub-model name.
 
     kind: ``"volumetric"`` (S = phi, A = 1) or ``"stiffness"`` (eqs 17-18, 22-23).
     Returns (S, A) as vectors over components.
     """
     if kind == "volumetric":
-        s = volumetric_split(phi)
+        s = volumetric_split(phi, checked=checked)
         return s, 0.0 * s + 1.0
     if kind == "stiffness":
         if stiffness is None:
             raise InputError("the stiffness energy split needs a stiffness (GPa) per component")
-        return stiffness_split(phi, stiffness), adjustment_factors(phi, stiffness)
+        return (stiffness_split(phi, stiffness, checked=checked),
+                adjustment_factors(phi, stiffness, checked=checked))
     raise InputError(f"energy split kind must be 'volumetric' or 'stiffness', got {kind!r}")

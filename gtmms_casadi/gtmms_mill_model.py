@@ -55,8 +55,7 @@ from .mill_equations import VOLUME_GUARD_M3, MillEquations
 from .mill_functions import MillFunctions
 from .mill_parameters import MillParameters
 from .parameters import ParameterSet
-from .power import make_power_model
-from .sizes import SizeClasses, passing_at, retained_from_table, size_at_passing
+from .sizes import passing_at, retained_from_table, size_at_passing
 
 
 class GtmmsMillModel(MillEquations, MillBalance, MillParameters, MillFunctions, MillChecks):
@@ -75,7 +74,7 @@ class GtmmsMillModel(MillEquations, MillBalance, MillParameters, MillFunctions, 
     def __init__(self, config: MillConfig, feed_lifted: bool = False):
         self.config = config
         self.feed_lifted = bool(feed_lifted)
-        self.sizes = SizeClasses(config.sieves_mm)
+        self.sizes = config.size_classes
         self.components = config.component_names
         self.parameters = ParameterSet()
         self.density = np.array([config.components[c].density_t_m3 for c in self.components])
@@ -85,8 +84,7 @@ class GtmmsMillModel(MillEquations, MillBalance, MillParameters, MillFunctions, 
         geom = config.mill
         self.mill_volume_m3 = geom.volume_m3
         self.segment_volume_m3 = geom.volume_m3 / config.segments
-        self.power_model = make_power_model(config.power.model, config.power.dimensions,
-                                            **config.power.model_options)
+        self.power_model = config.power.power_model
         self._segment_records = []
         self._build()
 

@@ -39,7 +39,8 @@ class MillBalance:
         # internal classification of each component (the same between every pair of segments)
         internal = [transport_model.internal_classification(
             self.sizes.representative, *par.classification[c],
-            fine_mm=cfg.classification[c].fine_mm, width_ln=cfg.transport["width_ln"])
+            fine_mm=cfg.classification[c].fine_mm, width_ln=cfg.transport["width_ln"],
+            checked=False)
             for c in self.components]
         # transport.rate_per_h and reference_holdup_t describe the mill body as a whole: its
         # K - 1 internal segments are tanks in series, each with 1/(K - 1) of the reference
@@ -50,7 +51,7 @@ class MillBalance:
             S, A, segment_power = self._segment_energy_split(agg, k, np.array(stiffness))
             hold_factor = transport_model.hold_up_factor(
                 agg.zs_mass[k], cfg.transport["reference_holdup_t"] / (K - 1),
-                par.alpha) if k < K - 1 else None
+                par.alpha, checked=False) if k < K - 1 else None
             for ci, c in enumerate(self.components):
                 s, b = self._breakage_terms(par, agg, ci, k, S, A, segment_power, e_dem, weights)
                 t = self._passage_rate(agg, k, internal[ci] * (k_segment * hold_factor)
@@ -94,7 +95,7 @@ class MillBalance:
         phi = ca.vertcat(*[(vols[j] + VOLUME_GUARD_M3 * phi0[j]) / (v_seg + VOLUME_GUARD_M3)
                            for j in range(len(vols))])
         if C + int(self.has_balls) > 1:
-            S, A = energy_split(self.config.energy["split"], phi, stiffness)
+            S, A = energy_split(self.config.energy["split"], phi, stiffness, checked=False)
         else:
             S, A = ca.SX(1.0), ca.SX(1.0)
         self._segment_records.append((phi, S, A))
@@ -108,10 +109,10 @@ class MillBalance:
             s = energy_based_specific_rate(
                 S[ci] * segment_power, agg.hold[ci][k], weights[ci], energy,
                 efficiency=par.efficiency, breaks=sizes.breaking,
-                absorption_denominator=agg.zs_abs[ci, k])
+                absorption_denominator=agg.zs_abs[ci, k], checked=False)
         elif br["rate"] == "austin":
             s = austin_selection(sizes.representative, br["a_per_h"], br["alpha"], br["mu_mm"],
-                                 br["big_lambda"])
+                                 br["big_lambda"], checked=False)
         else:
             s = ca.SX(ca.DM(br["rates_per_h"]))
         b = self.appearance[self.components[ci]].matrix(sizes, energy,

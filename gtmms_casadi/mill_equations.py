@@ -36,14 +36,15 @@ class MillEquations:
         en, rep = self.config.energy, self.sizes.representative
         e_dem = specific_energy(rep, self._dem_table(), turning_mm=par.turning,
                                 exponent=par.tail_q, width=en["fine_tail_width"],
-                                scale=par.e_scale)
+                                scale=par.e_scale, checked=False)
         weights = []
         for ci in range(len(self.components)):
-            w = absorption_weights(rep, self.density[ci], en["absorption"])
+            w = absorption_weights(rep, self.density[ci], en["absorption"], checked=False)
             if en["fine_capture"]:
                 # fine particles ride in the slurry and are seldom caught in collisions
                 # (GTMMS III section 3.2): the same tail lowers their share of the power
-                w = w * fine_tail_factor(rep, par.turning, par.tail_q, en["fine_tail_width"])
+                w = w * fine_tail_factor(rep, par.turning, par.tail_q, en["fine_tail_width"],
+                                         checked=False)
             weights.append(w)
         return e_dem, weights
 
@@ -104,18 +105,20 @@ class MillEquations:
             ore_density, porosity=geom.porosity, void_slurry_fraction=void_fill,
             slurry_density_t_m3=WATER_DENSITY, ball_filling=geom.ball_filling,
             filling=a.filling if self.has_balls else None,
-            ball_density_t_m3=geom.ball_density_t_m3)
+            ball_density_t_m3=geom.ball_density_t_m3, checked=False)
         if cfg.power.model == "austin":
             # Austin's constant K goes with his own rock-charge density (and his ball term)
             a.net_power = self.power_model.net_power_kw(
-                a.filling, speed, austin_rock_charge_density_t_m3(ore_density))
+                a.filling, speed, austin_rock_charge_density_t_m3(ore_density, checked=False),
+                checked=False)
         elif cfg.power.slurry_pool == "morrell":
             # the pool holds water (the voids' slurry is water here: every solid is in the bed)
             a.net_power = self.power_model.net_power_kw(
                 a.filling, speed, a.rho_charge, slurry_pool_volume_m3=a.pool_volume,
-                slurry_pool_density_t_m3=WATER_DENSITY)
+                slurry_pool_density_t_m3=WATER_DENSITY, checked=False)
         else:
-            a.net_power = self.power_model.net_power_kw(a.filling, speed, a.rho_charge)
+            a.net_power = self.power_model.net_power_kw(a.filling, speed, a.rho_charge,
+                                                        checked=False)
         a.power_density = a.net_power / (ore_volume + a.ball_solid_volume + VOLUME_GUARD_M3)
 
     def _filling(self, ore_volume):
@@ -132,7 +135,8 @@ class MillEquations:
         geom = self.config.mill
         voids = geom.porosity * self._filling(ore_volume) * self.mill_volume_m3
         return void_fill_and_pool_m3(water_t / WATER_DENSITY, voids,
-                                     smoothing=VOID_FILL_SMOOTHING, guard_m3=VOLUME_GUARD_M3)
+                                     smoothing=VOID_FILL_SMOOTHING, guard_m3=VOLUME_GUARD_M3,
+                                     checked=False)
 
     def _grate_discharge(self, a, par, speed) -> None:
         """Grate classification and the discharge rate d_max (1/h) of the last segment."""
@@ -141,13 +145,14 @@ class MillEquations:
             self.sizes.representative, par.xm, par.xg,
             pebble_port_fraction=dc["pebble_port_fraction"],
             xp_mm=dc["xp_mm"] if dc["pebble_port_fraction"] > 0 else None,
-            width_ln=dc["width_ln"])
-        open_area = discharge_model.grate_open_area_m2(geom.diameter_m, dc["open_area_fraction"])
+            width_ln=dc["width_ln"], checked=False)
+        open_area = discharge_model.grate_open_area_m2(geom.diameter_m, dc["open_area_fraction"],
+                                                       checked=False)
         flow_constant = par.flow_scale * discharge_model.grate_flow_constant_m3ph(
-            open_area, dc["radial_position"], speed, geom.diameter_m)
+            open_area, dc["radial_position"], speed, geom.diameter_m, checked=False)
         v_slurry = discharge_model.slurry_volume_m3(
             [a.hold[ci][K - 1] for ci in range(self.layout.C)], a.grate_c, list(self.density),
-            a.water[K - 1])
+            a.water[K - 1], checked=False)
         # the discharge segment holds the slurry pool in front of the grate; Morrell &
         # Stephenson's J_sp is that pool over the *mill* volume, so the pool (and the
         # residence time) does not shrink as the mill is cut into more segments
@@ -160,10 +165,10 @@ class MillEquations:
             _, pool = self._slurry_pool(ore_volume, water)
             a.d_max = discharge_model.discharge_rate_with_pool_per_h(
                 v_slurry, pool, a.water[K - 1] / WATER_DENSITY, water / WATER_DENSITY,
-                self.mill_volume_m3, flow_constant)
+                self.mill_volume_m3, flow_constant, checked=False)
         else:
             a.d_max = discharge_model.discharge_rate_per_h(v_slurry, self.mill_volume_m3,
-                                                           flow_constant)
+                                                           flow_constant, checked=False)
 
     def _dem_table(self) -> DEMEnergyTable:
         """The DEM energy table, read and validated with the config

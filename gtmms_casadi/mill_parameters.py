@@ -74,7 +74,7 @@ class MillParameters:
                 above_top=opts["above_top"], below_fit=opts["below_fit"],
                 fit_bottom_mm=opts["fit_bottom_mm"],
                 above_top_blend_ln=opts["above_top_blend_ln"],
-                below_fit_blend_ln=opts["below_fit_blend_ln"])
+                below_fit_blend_ln=opts["below_fit_blend_ln"], checked=False)
         if ac.kind == "jk_t10":
             reference = None if opts["reference_size_mm"] is None else P.add(
                 f"appearance.{c}.reference_size_mm", opts["reference_size_mm"], "mm",
@@ -85,7 +85,6 @@ class MillParameters:
                 b=P.add(f"appearance.{c}.b", opts["b"], "t/kWh", f"JK b of {c}", lower=1e-6),
                 progeny=opts["progeny"], reference_size_mm=reference,
                 threshold_kwh_t=P.add(f"appearance.{c}.threshold_kwh_t", opts["threshold_kwh_t"],
-                                      "kWh/t", f"breakage threshold energy of {c}", lower=0.0))
-        fixed = make_appearance("matrix", b=opts["matrix"])
-        fixed.matrix(self.sizes)  # checks its size against the sieves
-        return fixed
+                                      "kWh/t", f"breakage threshold energy of {c}", lower=0.0),
+                checked=False)
+        return make_appearance("matrix", b=opts["matrix"])

@@ -145,10 +145,7 @@ class PerfectMixingMillUnit:
         self.installed_power_kw = parameters["installed_power_kw"]
         self.weights = pm.interpolation_weights(parameters["rd_sizes_mm"], sizes.representative)
         self.matrix = broadbent_callcott_matrix(sizes)
-        from .power import MillDimensions, make_power_model
-
-        self.power_model = make_power_model(
-            "morrell", MillDimensions(parameters["diameter_m"], parameters["length_m"]))
+        self.power_model = parameters["power_model"]
 
     def register(self, P) -> ca.SX:
         par = self.par
@@ -189,7 +186,8 @@ class PerfectMixingMillUnit:
         rho_pulp = (mass + pm.PULP_GUARD_M3) / (v + pm.PULP_GUARD_M3)
         E = pm.BED_POROSITY
         rho = (1.0 - E) * self.par["ball_density_t_m3"] + E * rho_pulp
-        return self.power_model.net_power_kw(self.par["ball_filling"], speed, rho)
+        return self.power_model.net_power_kw(self.par["ball_filling"], speed, rho,
+                                             checked=False)
 
     def xdot_x(self, x, z, speed, p):
         return ca.jacobian(self.terms(x, z, speed, p).xdot, x)

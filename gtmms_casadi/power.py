@@ -100,13 +100,14 @@ def _is_zero(x) -> bool:
 # speed
 # ----------------------------------------------------------------------------------------
 
-def critical_speed_rev_s(diameter_m):
+def critical_speed_rev_s(diameter_m, *, checked: bool = True):
     """Critical speed N_c = sqrt(2 g / D) / (2 pi) (rev/s) of a mill of inside diameter D (m).
 
     Equal to 42.3 / sqrt(D) rpm; the speed at which a particle on the liner is held against
     it by centrifugal force at the top of its path (Napier-Munn et al. 1996, ch. 9).
     """
-    check.positive(diameter_m, "diameter_m", "m")
+    if checked:
+        check.positive(diameter_m, "diameter_m", "m")
     return sqrt(2.0 * GRAVITY_M_S2 / diameter_m) / (2.0 * math.pi)
 
 
@@ -130,7 +131,7 @@ def centrifuging_speed_fraction(filling):
     return 0.35 * (3.364 - filling)
 
 
-def toe_angle_rad(filling, speed_fraction):
+def toe_angle_rad(filling, speed_fraction, *, checked: bool = True):
     """Charge toe angle theta_T (rad), Morrell (1996) Part 1:
 
         theta_T = 2.5307 (1.2796 - J) (1 - exp(-19.42 (phi_c - phi))) + pi / 2,
@@ -138,19 +139,20 @@ def toe_angle_rad(filling, speed_fraction):
     with phi_c from :func:`centrifuging_speed_fraction`. Angles are measured from the
     horizontal through the mill axis; only sin(theta) enters the power.
     """
-    _check_filling_and_speed(filling, speed_fraction)
+    if checked:
+        _check_filling_and_speed(filling, speed_fraction)
     _check_below_centrifuging(filling, speed_fraction)
     phi_c = 0.35 * (3.364 - filling)
     return 2.5307 * (1.2796 - filling) * (1.0 - exp(-19.42 * (phi_c - speed_fraction))) \
         + 0.5 * math.pi
 
 
-def shoulder_angle_rad(filling, speed_fraction):
+def shoulder_angle_rad(filling, speed_fraction, *, checked: bool = True):
     """Charge shoulder angle theta_S (rad), Morrell (1996) Part 1:
 
         theta_S = pi / 2 - (theta_T - pi / 2) [(0.3386 + 0.1041 phi) + (1.54 - 2.5673 phi) J].
     """
-    theta_t = toe_angle_rad(filling, speed_fraction)
+    theta_t = toe_angle_rad(filling, speed_fraction, checked=checked)
     slope = (0.3386 + 0.1041 * speed_fraction) + (1.54 - 2.5673 * speed_fraction) * filling
     return 0.5 * math.pi - (theta_t - 0.5 * math.pi) * slope
 
@@ -187,7 +189,8 @@ class ChargeGeometry(NamedTuple):
     z: object
 
 
-def morrell_charge_geometry(diameter_m, filling, speed_fraction) -> ChargeGeometry:
+def morrell_charge_geometry(diameter_m, filling, speed_fraction,
+                            *, checked: bool = True) -> ChargeGeometry:
     """Charge shape of Morrell's C model (Morrell 1996 Part 1; Napier-Munn et al. 1996, ch. 9).
 
     Parameters
@@ -208,11 +211,12 @@ def morrell_charge_geometry(diameter_m, filling, speed_fraction) -> ChargeGeomet
         r_i   = r_m sqrt(1 - 2 pi beta J / s)                  inner surface radius
         z     = (1 - J)^0.4532
     """
-    check.positive(diameter_m, "diameter_m", "m")
-    theta_t = toe_angle_rad(filling, speed_fraction)
-    theta_s = shoulder_angle_rad(filling, speed_fraction)
+    if checked:
+        check.positive(diameter_m, "diameter_m", "m")
+    theta_t = toe_angle_rad(filling, speed_fraction, checked=checked)
+    theta_s = shoulder_angle_rad(filling, speed_fraction, checked=checked)
     r_m = 0.5 * diameter_m
-    n_m = speed_fraction * critical_speed_rev_s(diameter_m)
+    n_m = speed_fraction * critical_speed_rev_s(diameter_m, checked=checked)
     span = 2.0 * math.pi - theta_t + theta_s
     lift = sin(theta_s) - sin(theta_t)
     crescent = 1.0 - 2.0 * math.pi * filling / span
@@ -313,7 +317,7 @@ POOL_VOLUME_GUARD_M3 = 1e-6
 
 
 def void_fill_and_pool_m3(water_m3, voids_m3, *, smoothing=VOID_FILL_SMOOTHING,
-                          guard_m3=POOL_VOLUME_GUARD_M3):
+                          guard_m3=POOL_VOLUME_GUARD_M3, checked: bool = True):
     """Void filling U (-) and slurry pool volume (m3) from the slurry and void volumes.
 
     The voids of the rock (and ball) bed hold the slurry up to their volume; what is beyond
@@ -329,9 +333,10 @@ def void_fill_and_pool_m3(water_m3, voids_m3, *, smoothing=VOID_FILL_SMOOTHING,
     both are C-infinity in the volumes (s = ``smoothing``, 1e-3 of the ratio).  Numbers or
     CasADi; m3 in, (-, m3) out.
     """
-    check.non_negative(voids_m3, "voids_m3", "m3")
-    check.positive(smoothing, "smoothing")
-    check.positive(guard_m3, "guard_m3", "m3")
+    if checked:
+        check.non_negative(voids_m3, "voids_m3", "m3")
+        check.positive(smoothing, "smoothing")
+        check.positive(guard_m3, "guard_m3", "m3")
     denominator = voids_m3 + guard_m3
     ratio = (water_m3 + 0.5 * guard_m3) / denominator
     excess = sqrt((ratio - 1.0) ** 2 + smoothing**2)
@@ -444,7 +449,7 @@ def _cone_power_kw(r_m, cone_length_m, trunnion_radius_m, n_m, filling, geometry
 def morrell_c_net_power_kw(diameter_m, length_m, filling, speed_fraction, charge_density_t_m3,
                            *, k=MORRELL_K, cone_length_m=0.0, trunnion_diameter_m=0.0,
                            slurry_pool_density_t_m3=None, slurry_pool_toe_angle_rad=None,
-                           slurry_pool_volume_m3=None):
+                           slurry_pool_volume_m3=None, checked: bool = True):
     """Net power draw (kW) of a tumbling mill by Morrell's C model: k (P_t + P_c).
 
     Net power is gross (motor input) power less the no-load power (Morrell 1996 Part 2:
@@ -472,31 +477,35 @@ def morrell_c_net_power_kw(diameter_m, length_m, filling, speed_fraction, charge
 
     Returns kW, of the kind of the inputs (numpy or CasADi). Finite and exactly 0 at J = 0.
     """
-    check.positive(diameter_m, "diameter_m", "m")
-    check.positive(length_m, "length_m", "m")
-    _check_filling_and_speed(filling, speed_fraction)
-    check.positive(charge_density_t_m3, "charge_density_t_m3", "t/m3")
-    check.positive(k, "k")
-    check.non_negative(cone_length_m, "cone_length_m", "m")
-    check.non_negative(trunnion_diameter_m, "trunnion_diameter_m", "m")
+    if checked:
+        check.positive(diameter_m, "diameter_m", "m")
+        check.positive(length_m, "length_m", "m")
+        _check_filling_and_speed(filling, speed_fraction)
+        check.positive(charge_density_t_m3, "charge_density_t_m3", "t/m3")
+        check.positive(k, "k")
+        check.non_negative(cone_length_m, "cone_length_m", "m")
+        check.non_negative(trunnion_diameter_m, "trunnion_diameter_m", "m")
     if slurry_pool_volume_m3 is not None:
         if slurry_pool_toe_angle_rad is not None:
             raise InputError("give slurry_pool_toe_angle_rad (overflow mill) or "
                              "slurry_pool_volume_m3 (grate mill with a pool), not both")
-        check.non_negative(slurry_pool_volume_m3, "slurry_pool_volume_m3", "m3")
+        if checked:
+            check.non_negative(slurry_pool_volume_m3, "slurry_pool_volume_m3", "m3")
         if slurry_pool_density_t_m3 is None:
             slurry_pool_density_t_m3 = WATER_DENSITY_T_M3
     elif (slurry_pool_density_t_m3 is None) != (slurry_pool_toe_angle_rad is None):
         raise InputError("slurry_pool_density_t_m3 and slurry_pool_toe_angle_rad go together: "
                          "give both (overflow mill) or neither (grate discharge)")
     if slurry_pool_density_t_m3 is not None:
-        check.positive(slurry_pool_density_t_m3, "slurry_pool_density_t_m3", "t/m3")
+        if checked:
+            check.positive(slurry_pool_density_t_m3, "slurry_pool_density_t_m3", "t/m3")
         if slurry_pool_toe_angle_rad is not None:
-            check.finite(slurry_pool_toe_angle_rad, "slurry_pool_toe_angle_rad")
+            if checked:
+                check.finite(slurry_pool_toe_angle_rad, "slurry_pool_toe_angle_rad")
 
-    geometry = morrell_charge_geometry(diameter_m, filling, speed_fraction)
+    geometry = morrell_charge_geometry(diameter_m, filling, speed_fraction, checked=checked)
     r_m = 0.5 * diameter_m
-    n_m = speed_fraction * critical_speed_rev_s(diameter_m)
+    n_m = speed_fraction * critical_speed_rev_s(diameter_m, checked=checked)
     if slurry_pool_volume_m3 is not None:
         slurry_pool_toe_angle_rad = slurry_toe_angle_rad(slurry_pool_volume_m3, geometry,
                                                          diameter_m, length_m)
@@ -566,22 +575,24 @@ AUSTIN_SOLIDS_MASS_FRACTION = 0.8
 
 
 def austin_rock_charge_density_t_m3(ore_density_t_m3, *, porosity=AUSTIN_POROSITY,
-                                    solids_mass_fraction=AUSTIN_SOLIDS_MASS_FRACTION):
+                                    solids_mass_fraction=AUSTIN_SOLIDS_MASS_FRACTION,
+                                    checked: bool = True):
     """Austin's (1990) rock-charge density (1 - eps_B) rho_s / w_c (t/m3).
 
     The rock mass per unit charge volume (1 - eps_B) rho_s divided by the mass fraction of
     solids in the charge w_c: the mass of rock and slurry per unit charge volume. Austin
     fitted K = 10.6 with eps_B = 0.3 and w_c = 0.8.
     """
-    check.positive(ore_density_t_m3, "ore_density_t_m3", "t/m3")
-    check.in_range(porosity, "porosity", 0.0, 1.0, open_low=True, open_high=True)
-    check.in_range(solids_mass_fraction, "solids_mass_fraction", 0.0, 1.0, open_low=True)
+    if checked:
+        check.positive(ore_density_t_m3, "ore_density_t_m3", "t/m3")
+        check.in_range(porosity, "porosity", 0.0, 1.0, open_low=True, open_high=True)
+        check.in_range(solids_mass_fraction, "solids_mass_fraction", 0.0, 1.0, open_low=True)
     return (1.0 - porosity) * ore_density_t_m3 / solids_mass_fraction
 
 
 def austin_net_power_kw(diameter_m, length_m, filling, speed_fraction, charge_density_t_m3, *,
                         ball_filling=0.0, ball_density_t_m3=STEEL_BALL_DENSITY_T_M3,
-                        porosity=AUSTIN_POROSITY, K=AUSTIN_K, A=AUSTIN_A):
+                        porosity=AUSTIN_POROSITY, K=AUSTIN_K, A=AUSTIN_A, checked: bool = True):
     """Mill power (kW) of a SAG/AG mill cylinder by Austin (1990):
 
         P = K D^2.5 L (1 - A J) [rho_c J + 0.6 J_B (rho_b - rho_c / (1 - eps_B))]
@@ -604,18 +615,20 @@ def austin_net_power_kw(diameter_m, length_m, filling, speed_fraction, charge_de
     ball_density_t_m3, porosity: rho_b (7.8) and eps_B (0.3) of the ball term.
     K, A: Austin's constants (10.6, 1.03), > 0.
     """
-    check.positive(diameter_m, "diameter_m", "m")
-    check.positive(length_m, "length_m", "m")
-    check.positive(K, "K")
-    check.positive(A, "A")
-    _check_filling_and_speed(filling, speed_fraction)
+    if checked:
+        check.positive(diameter_m, "diameter_m", "m")
+        check.positive(length_m, "length_m", "m")
+        check.positive(K, "K")
+        check.positive(A, "A")
+        _check_filling_and_speed(filling, speed_fraction)
     if _is_number(filling, A) and np.any(_numbers(filling) * _numbers(A) >= 1.0):
         raise InputError(f"filling must be below 1 / A = {1.0 / float(np.max(_numbers(A))):.4g} "
                          "(Austin's (1 - A J) factor)")
-    check.positive(charge_density_t_m3, "charge_density_t_m3", "t/m3")
-    check.non_negative(ball_filling, "ball_filling")
-    check.positive(ball_density_t_m3, "ball_density_t_m3", "t/m3")
-    check.in_range(porosity, "porosity", 0.0, 1.0, open_low=True, open_high=True)
+    if checked:
+        check.positive(charge_density_t_m3, "charge_density_t_m3", "t/m3")
+        check.non_negative(ball_filling, "ball_filling")
+        check.positive(ball_density_t_m3, "ball_density_t_m3", "t/m3")
+        check.in_range(porosity, "porosity", 0.0, 1.0, open_low=True, open_high=True)
     _check_ball_filling(ball_filling, filling)
 
     speed_factor = speed_fraction * (1.0 - 0.1 * exp(-(9.0 - 10.0 * speed_fraction)
@@ -671,7 +684,7 @@ def slurry_density_t_m3(solids_density_t_m3, solids_mass_fraction):
 def charge_density_t_m3(ore_density_t_m3, *, porosity=0.4, void_slurry_fraction=1.0,
                         slurry_density_t_m3=None, slurry_solids_volume_fraction=None,
                         ball_filling=0.0, filling=None,
-                        ball_density_t_m3=STEEL_BALL_DENSITY_T_M3):
+                        ball_density_t_m3=STEEL_BALL_DENSITY_T_M3, checked: bool = True):
     """Density of the mill charge (t/m3): rock, balls and the slurry in their voids.
 
     Morrell (1996) Part 1 (Napier-Munn et al. 1996, ch. 9):
@@ -696,26 +709,31 @@ def charge_density_t_m3(ore_density_t_m3, *, porosity=0.4, void_slurry_fraction=
         ball mill (J_B > 0); 0 <= J_B <= J_t.
     ball_density_t_m3: rho_b, 7.8 for steel.
     """
-    check.positive(ore_density_t_m3, "ore_density_t_m3", "t/m3")
-    check.in_range(porosity, "porosity", 0.0, 1.0, open_low=True, open_high=True)
-    check.fraction(void_slurry_fraction, "void_slurry_fraction")
+    if checked:
+        check.positive(ore_density_t_m3, "ore_density_t_m3", "t/m3")
+        check.in_range(porosity, "porosity", 0.0, 1.0, open_low=True, open_high=True)
+        check.fraction(void_slurry_fraction, "void_slurry_fraction")
     if (slurry_density_t_m3 is None) == (slurry_solids_volume_fraction is None):
         raise InputError("give exactly one of slurry_density_t_m3 and "
                          "slurry_solids_volume_fraction")
     if slurry_density_t_m3 is not None:
-        check.positive(slurry_density_t_m3, "slurry_density_t_m3", "t/m3")
+        if checked:
+            check.positive(slurry_density_t_m3, "slurry_density_t_m3", "t/m3")
         rho_p = slurry_density_t_m3
     else:
-        check.fraction(slurry_solids_volume_fraction, "slurry_solids_volume_fraction")
+        if checked:
+            check.fraction(slurry_solids_volume_fraction, "slurry_solids_volume_fraction")
         rho_p = (slurry_solids_volume_fraction * ore_density_t_m3
                  + (1.0 - slurry_solids_volume_fraction) * WATER_DENSITY_T_M3)
     density = (1.0 - porosity) * ore_density_t_m3 + porosity * void_slurry_fraction * rho_p
-    check.non_negative(ball_filling, "ball_filling")
+    if checked:
+        check.non_negative(ball_filling, "ball_filling")
     if not _is_zero(ball_filling):
         if filling is None:
             raise InputError("filling (J_t) is needed with a non-zero ball_filling")
-        check.in_range(filling, "filling", 0.0, 1.0, open_low=True, open_high=True)
-        check.positive(ball_density_t_m3, "ball_density_t_m3", "t/m3")
+        if checked:
+            check.in_range(filling, "filling", 0.0, 1.0, open_low=True, open_high=True)
+            check.positive(ball_density_t_m3, "ball_density_t_m3", "t/m3")
         _check_ball_filling(ball_filling, filling)
         density = density + (1.0 - porosity) * (ball_filling / filling) * (
             ball_density_t_m3 - ore_density_t_m3)
@@ -847,7 +865,8 @@ class MorrellCPower(PowerModel):
     takes_slurry_pool = True
 
     def net_power_kw(self, filling, speed_fraction, charge_density_t_m3, *,
-                     slurry_pool_volume_m3=None, slurry_pool_density_t_m3=None):
+                     slurry_pool_volume_m3=None, slurry_pool_density_t_m3=None,
+                     checked: bool = True):
         """Net power (kW); with ``slurry_pool_volume_m3`` the pool of a grate mill (the
         slurry toe angle from :func:`slurry_toe_angle_rad`; density default water)."""
         m = self.mill
@@ -863,7 +882,7 @@ class MorrellCPower(PowerModel):
         return morrell_c_net_power_kw(
             m.diameter_m, m.belly_length_m, filling, speed_fraction, charge_density_t_m3,
             k=self.k, cone_length_m=m.cone_length_m, trunnion_diameter_m=m.trunnion_diameter_m,
-            **pool)
+            checked=checked, **pool)
 
     def no_load_power_kw(self, speed_fraction):
         m = self.mill
@@ -903,13 +922,14 @@ class AustinPower(PowerModel):
         self.ball_density_t_m3 = ball_density_t_m3
         self.porosity = porosity
 
-    def net_power_kw(self, filling, speed_fraction, charge_density_t_m3, **pool):
+    def net_power_kw(self, filling, speed_fraction, charge_density_t_m3, *,
+                     checked: bool = True, **pool):
         self._no_pool(pool)
         m = self.mill
         return austin_net_power_kw(
             m.diameter_m, m.belly_length_m, filling, speed_fraction, charge_density_t_m3,
             ball_filling=self.ball_filling, ball_density_t_m3=self.ball_density_t_m3,
-            porosity=self.porosity, K=self.K, A=self.A)
+            porosity=self.porosity, K=self.K, A=self.A, checked=checked)
 
     def filling_limit(self, speed_fraction) -> float:
         """J < 1 / A: Austin's (1 - A J) factor (power falls to zero there)."""

@@ -51,7 +51,8 @@ def _is_zero_number(value) -> bool:
     return not is_symbolic(value) and float(value) == 0.0
 
 
-def log_polyline(x_mm, knots_mm: Sequence, values: Sequence, width_ln=DEFAULT_WIDTH_LN):
+def log_polyline(x_mm, knots_mm: Sequence, values: Sequence, width_ln=DEFAULT_WIDTH_LN,
+                 *, checked: bool = True):
     """A polyline in semi-log coordinates, optionally with rounded corners.
 
     The exact function is linear in ln(x) between consecutive knots
@@ -79,14 +80,17 @@ def log_polyline(x_mm, knots_mm: Sequence, values: Sequence, width_ln=DEFAULT_WI
             f"knots_mm and values must have the same length >= 2; got {len(knots_mm)} and "
             f"{len(values)}"
         )
-    check.positive(x_mm, "x_mm", "mm")
+    if checked:
+        check.positive(x_mm, "x_mm", "mm")
     for k, knot in enumerate(knots_mm):
-        check.positive(knot, f"knots_mm[{k}]", "mm")
-        check.finite(values[k], f"values[{k}]")
+        if checked:
+            check.positive(knot, f"knots_mm[{k}]", "mm")
+            check.finite(values[k], f"values[{k}]")
     numeric = [float(k) for k in knots_mm if not is_casadi(k)]
     if len(numeric) == len(knots_mm) and any(b <= a for a, b in zip(numeric, numeric[1:])):
         raise InputError(f"knots_mm must be strictly increasing, got {numeric}")
-    check.non_negative(width_ln, "width_ln")
+    if checked:
+        check.non_negative(width_ln, "width_ln")
 
     exact = _is_zero_number(width_ln)
     if exact and not is_casadi(x_mm, *knots_mm, *values):
@@ -117,7 +121,8 @@ def log_polyline(x_mm, knots_mm: Sequence, values: Sequence, width_ln=DEFAULT_WI
 # ------------------------------------------------------------------ internal classification
 
 def internal_classification(x_mm, transition_mm, bypass, fine_mm=None, *,
-                            fine_ratio=DEFAULT_FINE_RATIO, width_ln=DEFAULT_WIDTH_LN):
+                            fine_ratio=DEFAULT_FINE_RATIO, width_ln=DEFAULT_WIDTH_LN,
+                            checked: bool = True):
     """Internal classification between mill segments: fraction of each size that moves along.
 
     GTMMS III (section 4, Figs 8 and 10) describes the internal classification as "a trilinear
@@ -151,19 +156,22 @@ def internal_classification(x_mm, transition_mm, bypass, fine_mm=None, *,
     -------
     c per size (dimensionless, in [bypass, 1]); numpy vector or CasADi column.
     """
-    check.positive(transition_mm, "transition_mm", "mm")
-    check.fraction(bypass, "bypass")
+    if checked:
+        check.positive(transition_mm, "transition_mm", "mm")
+        check.fraction(bypass, "bypass")
     if fine_mm is None:
-        check.in_range(fine_ratio, "fine_ratio", 0.0, 1.0, open_low=True, open_high=True)
+        if checked:
+            check.in_range(fine_ratio, "fine_ratio", 0.0, 1.0, open_low=True, open_high=True)
         fine_mm = fine_ratio * transition_mm
     else:
-        check.positive(fine_mm, "fine_mm", "mm")
+        if checked:
+            check.positive(fine_mm, "fine_mm", "mm")
         if not is_casadi(fine_mm, transition_mm) and float(fine_mm) >= float(transition_mm):
             raise InputError(
                 f"fine_mm ({float(fine_mm)} mm) must be below transition_mm "
                 f"({float(transition_mm)} mm)"
             )
-    return log_polyline(x_mm, [fine_mm, transition_mm], [1.0, bypass], width_ln)
+    return log_polyline(x_mm, [fine_mm, transition_mm], [1.0, bypass], width_ln, checked=checked)
 
 
 # ------------------------------------------------------------------------ rate of passage
@@ -183,13 +191,15 @@ def rate_constant_from_residence_time(residence_time_h):
     return 1.0 / residence_time_h
 
 
-def hold_up_factor(segment_total_t, reference_hold_up_t, exponent, eps_t=DEFAULT_HOLD_UP_EPS_T):
+def hold_up_factor(segment_total_t, reference_hold_up_t, exponent, eps_t=DEFAULT_HOLD_UP_EPS_T,
+                   *, checked: bool = True):
     """(M / M_ref)**alpha with M smoothed as sqrt(M**2 + eps**2): finite with finite
     derivatives (in M and in alpha) at an empty segment, for any alpha >= 0."""
-    check.positive(reference_hold_up_t, "reference_hold_up_t", "t")
-    check.non_negative(exponent, "exponent")
-    check.positive(eps_t, "eps_t", "t")
-    check.finite(segment_total_t, "segment_total_t")
+    if checked:
+        check.positive(reference_hold_up_t, "reference_hold_up_t", "t")
+        check.non_negative(exponent, "exponent")
+        check.positive(eps_t, "eps_t", "t")
+        check.finite(segment_total_t, "segment_total_t")
     return (smooth_abs(segment_total_t, eps_t) / reference_hold_up_t) ** exponent
 
 

@@ -212,7 +212,7 @@ class FourDAppearance(CumulativeAppearance):
                  above_top: str = "self_similar", *, below_fit: str = "self_similar",
                  fit_bottom_mm: float = FIT_BOTTOM_MM,
                  above_top_blend_ln: float = ABOVE_TOP_BLEND_LN,
-                 below_fit_blend_ln: float = BELOW_FIT_BLEND_LN):
+                 below_fit_blend_ln: float = BELOW_FIT_BLEND_LN, checked: bool = True):
         if above_top not in ABOVE_TOP_RULES:
             raise InputError(f"above_top must be one of {ABOVE_TOP_RULES}, got {above_top!r}")
         if below_fit not in BELOW_FIT_RULES:
@@ -220,11 +220,12 @@ class FourDAppearance(CumulativeAppearance):
         self.above_top = above_top
         self.below_fit = below_fit
         self.parameters = _lookup_parameters(parameters)
-        check.positive(x_top_mm, "x_top_mm", "mm")
-        check.positive(e_top_kwh_t, "e_top_kwh_t", "kWh/t")
-        check.positive(fit_bottom_mm, "fit_bottom_mm", "mm")
-        check.non_negative(above_top_blend_ln, "above_top_blend_ln")
-        check.non_negative(below_fit_blend_ln, "below_fit_blend_ln")
+        if checked:
+            check.positive(x_top_mm, "x_top_mm", "mm")
+            check.positive(e_top_kwh_t, "e_top_kwh_t", "kWh/t")
+            check.positive(fit_bottom_mm, "fit_bottom_mm", "mm")
+            check.non_negative(above_top_blend_ln, "above_top_blend_ln")
+            check.non_negative(below_fit_blend_ln, "below_fit_blend_ln")
         if is_casadi(fit_bottom_mm, above_top_blend_ln, below_fit_blend_ln):
             raise InputError("fit_bottom_mm and the blend widths must be numbers")
         self.x_top_mm = x_top_mm

@@ -133,8 +133,9 @@ class SwebrecTFamily:
     ``undulation``: the Swebrec exponent c (> 0), a number or a CasADi symbol.
     """
 
-    def __init__(self, undulation=2.0):
-        check.positive(undulation, "undulation")
+    def __init__(self, undulation=2.0, *, checked: bool = True):
+        if checked:
+            check.positive(undulation, "undulation")
         self.undulation = undulation
 
     def __repr__(self) -> str:
@@ -174,18 +175,21 @@ class JKT10Appearance(CumulativeAppearance):
     """
 
     def __init__(self, A, b, family=None, progeny="swebrec", reference_size_mm=None,
-                 threshold_kwh_t=0.0):
-        _check_a_b(A, b)
+                 threshold_kwh_t=0.0, *, checked: bool = True):
+        if checked:
+            _check_a_b(A, b)
         if progeny not in PROGENY_MODES:
             raise InputError(f"progeny must be one of {list(PROGENY_MODES)}, got {progeny!r}")
         if reference_size_mm is not None:
-            check.positive(reference_size_mm, "reference_size_mm", "mm")
-        check.non_negative(threshold_kwh_t, "threshold_kwh_t", "kWh/t")
+            if checked:
+                check.positive(reference_size_mm, "reference_size_mm", "mm")
+        if checked:
+            check.non_negative(threshold_kwh_t, "threshold_kwh_t", "kWh/t")
         self.reference_size_mm = reference_size_mm
         self.threshold_kwh_t = threshold_kwh_t
         self.A = A
         self.b = b
-        self.family = SwebrecTFamily() if family is None else family
+        self.family = SwebrecTFamily(checked=checked) if family is None else family
         self.progeny = progeny
 
     @classmethod

@@ -48,8 +48,10 @@ class UnitKind:
     #: True for a unit with states of its own (mill, sump): the circuit model integrates it,
     #: its outlets are functions of its states (:mod:`gtmms_casadi.units.flowsheet`)
     holdup: bool = False
-    #: evaluate(parameters, inlets, densities) -> {outlet: Stream}: ``inlets`` maps each
-    #: inlet port to its list of streams, ``densities`` the components' densities (t/m3)
+    #: evaluate(parameters, inlets, densities, checked) -> {outlet: Stream}: ``inlets`` maps
+    #: each inlet port to its list of streams, ``densities`` the components' densities (t/m3);
+    #: ``checked=False`` skips the checks of the parameters (read and validated with the
+    #: configuration: the symbolic circuit's build), never those of the streams' numbers
     evaluate: Callable | None = None
     #: True for a kind whose ``parse`` takes the reader's context (the circuit file's path
     #: and the mill configuration reader: a mill unit with its own definition)
@@ -57,7 +59,8 @@ class UnitKind:
     #: True for a mill (its power, filling and specific energy are reported per unit)
     mill: bool = False
 
-    def __call__(self, parameters: dict, inlets: dict, densities=None) -> dict:
+    def __call__(self, parameters: dict, inlets: dict, densities=None, *,
+                 checked: bool = True) -> dict:
         if self.holdup:
             raise NotImplementedError(f"unit kind {self.kind!r} has states of its own: the "
                                       f"circuit model integrates it (gtmms_casadi.mill."
@@ -65,7 +68,7 @@ class UnitKind:
         if not self.built or self.evaluate is None:
             raise NotImplementedError(f"unit kind {self.kind!r} is declared for the flowsheet "
                                       f"graph but has no unit model yet")
-        return self.evaluate(parameters, inlets, densities)
+        return self.evaluate(parameters, inlets, densities, checked)
 
 
 def _fixed(names: tuple[str, ...]) -> Callable[[dict], tuple[str, ...]]:
@@ -77,28 +80,28 @@ def _one(inlets: dict, port: str = "feed") -> Stream:
     return stream
 
 
-def _eval_screen(p, inlets, densities):
-    return screen.screen_whiten(_one(inlets), **p)
+def _eval_screen(p, inlets, densities, checked=True):
+    return screen.screen_whiten(_one(inlets), checked=checked, **p)
 
 
-def _eval_cyclone(p, inlets, densities):
+def _eval_cyclone(p, inlets, densities, checked=True):
     if densities is None:
         raise ValueError("hydrocyclone_plitt needs the components' densities")
-    return hydrocyclone.hydrocyclone_plitt(_one(inlets), densities, **p)
+    return hydrocyclone.hydrocyclone_plitt(_one(inlets), densities, checked=checked, **p)
 
 
-def _eval_crusher(p, inlets, densities):
+def _eval_crusher(p, inlets, densities, checked=True):
     q = dict(p)
     q.pop("breakage")            # "broadbent_callcott", the crusher's default
-    return crusher.crusher_whiten(_one(inlets), **q)
+    return crusher.crusher_whiten(_one(inlets), checked=checked, **q)
 
 
-def _eval_mixer(p, inlets, densities):
-    return mixer.mixer(inlets["feed"], **p)
+def _eval_mixer(p, inlets, densities, checked=True):
+    return mixer.mixer(inlets["feed"], checked=checked, **p)
 
 
-def _eval_splitter(p, inlets, densities):
-    return splitter.splitter(_one(inlets), p["fractions"])
+def _eval_splitter(p, inlets, densities, checked=True):
+    return splitter.splitter(_one(inlets), p["fractions"], checked=checked)
 
 
 KINDS: dict[str, UnitKind] = {

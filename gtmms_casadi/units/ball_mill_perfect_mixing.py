@@ -159,7 +159,7 @@ def parse_parameters(t, sizes) -> dict:
     mm, > 0, distinct, at least 1) and ``rd_per_h`` (r/d* at the knots, 1/h, > 0, as many),
     ``ball_filling`` (J_B, in (0, 0.5], default 0.35), ``speed_fraction`` (of critical, in
     (0.4, 0.9), default 0.75), ``ball_density_t_m3`` (default 7.8), ``installed_power_kw``
-    (kW, > 0)."""
+    (kW, > 0).  ``power_model`` holds Morrell's net power model of the dimensions."""
     out = {
         "diameter_m": t.number("diameter_m", low=0.0, open_low=True, unit="m"),
         "length_m": t.number("length_m", low=0.0, open_low=True, unit="m"),
@@ -178,4 +178,13 @@ def parse_parameters(t, sizes) -> dict:
                                                 f"(mm), got {knots.tolist()}")
     out["rd_per_h"] = t.numbers("rd_per_h", low=0.0, open_low=True, unit="1/h",
                                 length=knots.size)
+    out["power_model"] = _power_model(out)
     return out
+
+
+def _power_model(par: dict):
+    """Morrell's power model of the mill's dimensions, made (and checked) when the unit is
+    read: the model's build checks nothing."""
+    from ..power import MillDimensions, make_power_model
+
+    return make_power_model("morrell", MillDimensions(par["diameter_m"], par["length_m"]))

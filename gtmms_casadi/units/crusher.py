@@ -91,7 +91,8 @@ _U_FLOOR = 1e-300
 DEFAULT_K3 = 2.3
 
 
-def whiten_classification(d_mm, k1_mm, k2_mm, k3=DEFAULT_K3, smoothing=0.0):
+def whiten_classification(d_mm, k1_mm, k2_mm, k3=DEFAULT_K3, smoothing=0.0,
+                          *, checked: bool = True):
     """Whiten's crusher classification function C(d), eq (W1).
 
     Parameters
@@ -107,11 +108,12 @@ def whiten_classification(d_mm, k1_mm, k2_mm, k3=DEFAULT_K3, smoothing=0.0):
     -------
     C per size in [0, 1], non-decreasing in d.
     """
-    check.positive(d_mm, "d_mm", "mm")
-    check.positive(k1_mm, "k1_mm", "mm")
-    check.positive(k2_mm, "k2_mm", "mm")
-    check.positive(k3, "k3")
-    check.non_negative(smoothing, "smoothing")
+    if checked:
+        check.positive(d_mm, "d_mm", "mm")
+        check.positive(k1_mm, "k1_mm", "mm")
+        check.positive(k2_mm, "k2_mm", "mm")
+        check.positive(k3, "k3")
+        check.non_negative(smoothing, "smoothing")
     if not is_casadi(k1_mm, k2_mm) and float(k2_mm) <= float(k1_mm):
         raise InputError(f"k2_mm ({float(k2_mm)} mm) must be above k1_mm ({float(k1_mm)} mm)")
     u = (k2_mm - d_mm) / (k2_mm - k1_mm)
@@ -147,7 +149,7 @@ def broadbent_callcott_matrix(sizes: SizeClasses) -> np.ndarray:
     return b
 
 
-def _as_matrix_list(breakage, n_components: int, n: int) -> list:
+def _as_matrix_list(breakage, n_components: int, n: int, *, checked: bool = True) -> list:
     mats = list(breakage) if isinstance(breakage, (list, tuple)) else [breakage] * n_components
     if len(mats) != n_components:
         raise InputError(f"breakage needs one matrix or one per component ({n_components}), "
@@ -161,7 +163,8 @@ def _as_matrix_list(breakage, n_components: int, n: int) -> list:
             if np.any(np.abs(np.triu(b, 1)) > 0):
                 raise InputError(f"breakage matrix {k} must be lower triangular (no progeny "
                                  f"coarser than the parent)")
-            check.non_negative(b, f"breakage matrix {k}")
+            if checked:
+                check.non_negative(b, f"breakage matrix {k}")
             sums = b.sum(axis=0)
             if np.any(np.abs(sums - 1.0) > 1e-12):
                 j = int(np.flatnonzero(np.abs(sums - 1.0) > 1e-12)[0])
@@ -213,7 +216,7 @@ def whiten_product(feed_by_class, classification, breakage):
 
 
 def crusher_whiten(feed: Stream, *, k1_mm, k2_mm, k3=DEFAULT_K3, breakage=None,
-                   smoothing=0.0) -> dict[str, Stream]:
+                   smoothing=0.0, checked: bool = True) -> dict[str, Stream]:
     """Crush a stream by Whiten's model: {"product": Stream} (water passes through).
 
     breakage: one n x n matrix for every component, or a list with one per component;
@@ -223,8 +226,9 @@ def crusher_whiten(feed: Stream, *, k1_mm, k2_mm, k3=DEFAULT_K3, breakage=None,
     n = feed.sizes.n
     if breakage is None:
         breakage = broadbent_callcott_matrix(feed.sizes)
-    mats = _as_matrix_list(breakage, len(feed.components), n)
-    c = whiten_classification(feed.sizes.representative, k1_mm, k2_mm, k3, smoothing)
+    mats = _as_matrix_list(breakage, len(feed.components), n, checked=checked)
+    c = whiten_classification(feed.sizes.representative, k1_mm, k2_mm, k3, smoothing,
+                              checked=checked)
     c = c * feed.sizes.breaking          # the sink never breaks
     product = [whiten_product(f, c, b) for f, b in zip(feed.solids, mats)]
     return {"product": feed.with_flows(product, feed.water)}

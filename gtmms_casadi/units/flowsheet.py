@@ -219,7 +219,9 @@ class FlowsheetAssembly:
             params = node.parameters if parameters is None else parameters[unit]
             if symbolic and node.kind == "hydrocyclone_plitt":
                 params = {**params, "flow_guard_m3ph": CYCLONE_FLOW_GUARD_M3PH}
-            result = KINDS[node.kind](params, inlets, list(self.densities))
+            # a symbolic circuit is the model's build: its parameters were checked when
+            # the configuration was read
+            result = KINDS[node.kind](params, inlets, list(self.densities), checked=not symbolic)
             for port, name in g.outlet_streams(unit).items():
                 if name in torn:
                     if computed is not None:

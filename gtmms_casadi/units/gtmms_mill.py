@@ -58,7 +58,7 @@ def parse_parameters(t, sizes, context=None) -> dict:
     errors name the file or the key path) and must not itself be a circuit.  Its [feed] is
     not used (the unit is fed by its streams); its components must be the circuit's (names,
     order and densities) and its size classes the circuit's (checked by the configuration
-    reader, naming the unit)."""
+    reader, naming the unit, the configuration's own mill and both grids)."""
     from ..errors import ConfigError
 
     if not t.has("config"):
@@ -87,12 +87,4 @@ def parse_parameters(t, sizes, context=None) -> dict:
     if config.flowsheet is not None:
         raise ConfigError(key, f"the mill definition of unit {t.path.rsplit('.', 1)[-1]!r} is "
                                f"itself a circuit ([flowsheet]); a unit's mill is one mill")
-    if config.sieves_mm.size != sizes.n or not np.allclose(config.sieves_mm, sizes.sieves,
-                                                            rtol=1e-9, atol=0.0):
-        raise ConfigError(key, f"unit {t.path.rsplit('.', 1)[-1]!r}: its size classes "
-                               f"({config.sieves_mm.size} sieves, {config.sieves_mm[0]:.4g} .. "
-                               f"{config.sieves_mm[-1]:.4g} mm) are not the circuit's "
-                               f"({sizes.n} sieves, {sizes.sieves[0]:.4g} .. "
-                               f"{sizes.sieves[-1]:.4g} mm): every mill of a circuit uses the "
-                               f"same size classes (give the same [sizes])")
     return {"config": config}

@@ -106,13 +106,15 @@ M3PH_TO_LPM = 1000.0 / 60.0
 # ------------------------------------------------------------------ the correlations
 
 def plitt_d50c_um(dc_cm, di_cm, do_cm, du_cm, h_cm, q_lpm, c_vol_percent, rho_s, rho_l=1.0,
-                  viscosity_cp=1.0, f1=1.0):
+                  viscosity_cp=1.0, f1=1.0, *, checked: bool = True):
     """Corrected cut size d50c (um), eq (P1)."""
     for v, name in ((dc_cm, "dc_cm"), (di_cm, "di_cm"), (do_cm, "do_cm"), (du_cm, "du_cm"),
                     (h_cm, "h_cm"), (q_lpm, "q_lpm"), (viscosity_cp, "viscosity_cp"),
                     (f1, "f1")):
-        check.positive(v, name)
-    check.in_range(c_vol_percent, "c_vol_percent", 0.0, 100.0, open_high=True)
+        if checked:
+            check.positive(v, name)
+    if checked:
+        check.in_range(c_vol_percent, "c_vol_percent", 0.0, 100.0, open_high=True)
     if not is_casadi(rho_s, rho_l) and float(rho_s) <= float(rho_l):
         raise InputError(f"rho_s ({rho_s} t/m3) must exceed the liquid density rho_l "
                          f"({rho_l} t/m3) for a cyclone to classify it")
@@ -121,39 +123,45 @@ def plitt_d50c_um(dc_cm, di_cm, do_cm, du_cm, h_cm, q_lpm, c_vol_percent, rho_s,
             / (du_cm**0.71 * h_cm**0.38 * q_lpm**0.45 * ((rho_s - rho_l) / 1.6)**0.5))
 
 
-def plitt_pressure_kpa(dc_cm, di_cm, do_cm, du_cm, h_cm, q_lpm, c_vol_percent, f2=1.0):
+def plitt_pressure_kpa(dc_cm, di_cm, do_cm, du_cm, h_cm, q_lpm, c_vol_percent, f2=1.0,
+                       *, checked: bool = True):
     """Feed pressure drop P (kPa), eq (P2)."""
     for v, name in ((dc_cm, "dc_cm"), (di_cm, "di_cm"), (do_cm, "do_cm"), (du_cm, "du_cm"),
                     (h_cm, "h_cm"), (q_lpm, "q_lpm"), (f2, "f2")):
-        check.positive(v, name)
+        if checked:
+            check.positive(v, name)
     return (f2 * 1.88 * q_lpm**1.78 * exp(0.0055 * c_vol_percent)
             / (dc_cm**0.37 * di_cm**0.94 * h_cm**0.28 * (du_cm**2 + do_cm**2)**0.87))
 
 
 def plitt_flow_split(dc_cm, do_cm, du_cm, h_cm, c_vol_percent, pressure_kpa, pulp_density,
-                     f3=1.0):
+                     f3=1.0, *, checked: bool = True):
     """Volumetric flow split S = underflow / overflow, eq (P3); H = P / (9.81 rho_p) (m)."""
     for v, name in ((dc_cm, "dc_cm"), (do_cm, "do_cm"), (du_cm, "du_cm"), (h_cm, "h_cm"),
                     (pressure_kpa, "pressure_kpa"), (pulp_density, "pulp_density"), (f3, "f3")):
-        check.positive(v, name)
+        if checked:
+            check.positive(v, name)
     head_m = pressure_kpa / (G * pulp_density)
     return (f3 * 1.9 * (du_cm / do_cm)**3.31 * h_cm**0.54 * (du_cm**2 + do_cm**2)**0.36
             * exp(0.0054 * c_vol_percent) / (head_m**0.24 * dc_cm**1.11))
 
 
-def plitt_sharpness(dc_cm, h_cm, q_lpm, split, f4=1.0):
+def plitt_sharpness(dc_cm, h_cm, q_lpm, split, f4=1.0, *, checked: bool = True):
     """Sharpness m of the corrected partition, eq (P4)."""
     for v, name in ((dc_cm, "dc_cm"), (h_cm, "h_cm"), (q_lpm, "q_lpm"), (f4, "f4")):
-        check.positive(v, name)
-    check.non_negative(split, "split")
+        if checked:
+            check.positive(v, name)
+    if checked:
+        check.non_negative(split, "split")
     return f4 * 1.94 * exp(-1.58 * split / (1.0 + split)) * (dc_cm**2 * h_cm / q_lpm)**0.15
 
 
-def plitt_corrected_partition(d_mm, d50c_mm, m):
+def plitt_corrected_partition(d_mm, d50c_mm, m, *, checked: bool = True):
     """Corrected fraction to the underflow, eq (P5): 1 - exp(-ln2 (d / d50c)^m)."""
-    check.positive(d_mm, "d_mm", "mm")
-    check.positive(d50c_mm, "d50c_mm", "mm")
-    check.positive(m, "m")
+    if checked:
+        check.positive(d_mm, "d_mm", "mm")
+        check.positive(d50c_mm, "d50c_mm", "mm")
+        check.positive(m, "m")
     return 1.0 - exp(-LN2 * (d_mm / d50c_mm)**m)
 
 
@@ -163,7 +171,7 @@ def plitt_operating_point(feed: Stream, densities_t_m3: Sequence, *, diameter_mm
                           vortex_finder_mm, apex_mm, free_vortex_height_mm, n_cyclones=1,
                           liquid_density_t_m3=1.0, viscosity_cp=1.0, d50_factor=1.0,
                           pressure_factor=1.0, split_factor=1.0, sharpness_factor=1.0,
-                          flow_guard_m3ph=0.0):
+                          flow_guard_m3ph=0.0, checked: bool = True):
     """Plitt's cut size (per component), pressure, split, sharpness and water recovery.
 
     Returns a namespace with ``d50c_mm`` (list, one per component), ``pressure_kpa``,
@@ -178,15 +186,16 @@ def plitt_operating_point(feed: Stream, densities_t_m3: Sequence, *, diameter_mm
     if len(rho) != len(feed.components):
         raise InputError(f"densities_t_m3 needs one value per component "
                          f"({len(feed.components)}), got {len(rho)}")
-    check.positive(rho, "densities_t_m3", "t/m3")
-    check.positive(liquid_density_t_m3, "liquid_density_t_m3", "t/m3")
+    if checked:
+        check.positive(rho, "densities_t_m3", "t/m3")
+        check.positive(liquid_density_t_m3, "liquid_density_t_m3", "t/m3")
     if not is_casadi(n_cyclones) and (float(n_cyclones) < 1):
         raise InputError(f"n_cyclones must be >= 1, got {n_cyclones}")
     cm = 0.1
     dc, di, do, du, h = (diameter_mm * cm, inlet_mm * cm, vortex_finder_mm * cm,
                          apex_mm * cm, free_vortex_height_mm * cm)
     vs_by_comp = [s / r for s, r in zip(feed.solids, rho)]          # m3/h by class
-    vs = feed.solids_volume_m3ph(rho)
+    vs = feed.solids_volume_m3ph(rho, checked=checked)
     vw = feed.water / liquid_density_t_m3
     q_m3ph = vs + vw + flow_guard_m3ph
     if not is_casadi(q_m3ph) and float(q_m3ph) <= 0.0:
@@ -195,11 +204,13 @@ def plitt_operating_point(feed: Stream, densities_t_m3: Sequence, *, diameter_mm
     q_lpm = q_m3ph * M3PH_TO_LPM / n_cyclones
     c_vol = 100.0 * vs / q_m3ph
     pulp_density = (feed.solids_tph() + feed.water) / q_m3ph
-    pressure = plitt_pressure_kpa(dc, di, do, du, h, q_lpm, c_vol, pressure_factor)
-    split = plitt_flow_split(dc, do, du, h, c_vol, pressure, pulp_density, split_factor)
-    sharp = plitt_sharpness(dc, h, q_lpm, split, sharpness_factor)
+    pressure = plitt_pressure_kpa(dc, di, do, du, h, q_lpm, c_vol, pressure_factor,
+                                  checked=checked)
+    split = plitt_flow_split(dc, do, du, h, c_vol, pressure, pulp_density, split_factor,
+                             checked=checked)
+    sharp = plitt_sharpness(dc, h, q_lpm, split, sharpness_factor, checked=checked)
     d50c_mm = [plitt_d50c_um(dc, di, do, du, h, q_lpm, c_vol, r, liquid_density_t_m3,
-                             viscosity_cp, d50_factor) / 1000.0 for r in rho]
+                             viscosity_cp, d50_factor, checked=checked) / 1000.0 for r in rho]
     lo, hi = float(feed.sizes.sieves[-1]), float(feed.sizes.sieves[0])
     for c, d in zip(feed.components, d50c_mm):
         if not is_casadi(d) and not (lo <= float(d) <= hi):
@@ -208,7 +219,7 @@ def plitt_operating_point(feed: Stream, densities_t_m3: Sequence, *, diameter_mm
                 f"{c!r} is outside the size grid [{lo:.4g}, {hi:.4g}] mm, where the classes "
                 f"cannot resolve it; extend the grid (sizes.bottom_mm) or check the geometry")
     x = feed.sizes.representative
-    corrected = [plitt_corrected_partition(x, d, sharp) for d in d50c_mm]
+    corrected = [plitt_corrected_partition(x, d, sharp, checked=checked) for d in d50c_mm]
     a = 0.0
     for yc, v in zip(corrected, vs_by_comp):
         a = a + _dot(yc, v)
@@ -225,14 +236,15 @@ def plitt_operating_point(feed: Stream, densities_t_m3: Sequence, *, diameter_mm
                            c_vol_percent=c_vol, pulp_density=pulp_density)
 
 
-def hydrocyclone_plitt(feed: Stream, densities_t_m3: Sequence, **geometry) -> dict[str, Stream]:
+def hydrocyclone_plitt(feed: Stream, densities_t_m3: Sequence, *, checked: bool = True,
+                       **geometry) -> dict[str, Stream]:
     """Split a stream in a (cluster of) hydrocyclone(s) by Plitt's model.
 
     ``geometry`` are the keyword arguments of :func:`plitt_operating_point` (diameters in mm,
     n_cyclones, calibration factors).  Returns {"underflow": Stream, "overflow": Stream};
     underflow + overflow = feed per component and class to rounding.
     """
-    op = plitt_operating_point(feed, densities_t_m3, **geometry)
+    op = plitt_operating_point(feed, densities_t_m3, checked=checked, **geometry)
     under, over = [], []
     for f, yc in zip(feed.solids, op.corrected):
         y = op.rf + (1.0 - op.rf) * yc

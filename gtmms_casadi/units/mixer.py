@@ -20,13 +20,15 @@ INLETS = ("feed",)      # one port that takes any number of streams
 OUTLETS = ("product",)
 
 
-def mixer(inlets: Sequence[Stream], water_addition_tph=0.0) -> dict[str, Stream]:
+def mixer(inlets: Sequence[Stream], water_addition_tph=0.0,
+          *, checked: bool = True) -> dict[str, Stream]:
     """Sum the inlet streams, eq (M1): {"product": Stream}."""
     inlets = list(inlets)
     if not inlets:
         raise InputError("mixer: at least one inlet stream is needed")
     check_compatible(inlets, "mixer inlets")
-    check.non_negative(water_addition_tph, "water_addition_tph", "t/h")
+    if checked:
+        check.non_negative(water_addition_tph, "water_addition_tph", "t/h")
     solids = list(inlets[0].solids)
     water = inlets[0].water
     for s in inlets[1:]:

@@ -56,7 +56,7 @@ INLETS = ("feed",)
 OUTLETS = ("oversize", "undersize")
 
 
-def whiten_efficiency(d_mm, d50c_mm, alpha, c_fines=1.0):
+def whiten_efficiency(d_mm, d50c_mm, alpha, c_fines=1.0, *, checked: bool = True):
     """Fraction of size d reporting to the fine product, Whiten's curve, eq (1).
 
     Parameters
@@ -70,10 +70,11 @@ def whiten_efficiency(d_mm, d50c_mm, alpha, c_fines=1.0):
     -------
     E_oa per size, in [0, C], decreasing in d; E_oa -> C as d -> 0 and -> 0 as d -> infinity.
     """
-    check.positive(d_mm, "d_mm", "mm")
-    check.positive(d50c_mm, "d50c_mm", "mm")
-    check.positive(alpha, "alpha")
-    check.fraction(c_fines, "c_fines")
+    if checked:
+        check.positive(d_mm, "d_mm", "mm")
+        check.positive(d50c_mm, "d50c_mm", "mm")
+        check.positive(alpha, "alpha")
+        check.fraction(c_fines, "c_fines")
     z = exp(-alpha * d_mm / d50c_mm)
     g = expm1(alpha)
     return c_fines * g * z / (1.0 + (g - 1.0) * z)
@@ -118,7 +119,7 @@ def _log_sum(a: float, b: float) -> float:
     return a + math.log1p(b * math.exp(-a))
 
 
-def whiten_beta_efficiency(d_mm, d50c_mm, alpha, beta, c_fines=1.0):
+def whiten_beta_efficiency(d_mm, d50c_mm, alpha, beta, c_fines=1.0, *, checked: bool = True):
     """Whiten-Beta curve (fish hook), fraction of size d to the fine product (Met Dynamics,
     "Partition (Size, Whiten-Beta)"):
 
@@ -129,9 +130,10 @@ def whiten_beta_efficiency(d_mm, d50c_mm, alpha, beta, c_fines=1.0):
     alpha and beta must be numbers (beta* is computed); d and d50c may be symbols.  Written
     in the overflow-free form of eq (1).
     """
-    check.positive(d_mm, "d_mm", "mm")
-    check.positive(d50c_mm, "d50c_mm", "mm")
-    check.fraction(c_fines, "c_fines")
+    if checked:
+        check.positive(d_mm, "d_mm", "mm")
+        check.positive(d50c_mm, "d50c_mm", "mm")
+        check.fraction(c_fines, "c_fines")
     b = whiten_beta_star(alpha, beta)
     x = d_mm / d50c_mm
     z = exp(-alpha * b * x)
@@ -155,13 +157,17 @@ def corrected_size_at_efficiency(efficiency, d50c_mm, alpha):
     return d50c_mm * math.log(g / efficiency - g + 1.0) / alpha
 
 
-def partition_to_oversize(d_mm, d50c_mm, alpha, fines_bypass=0.0, beta=0.0):
+def partition_to_oversize(d_mm, d50c_mm, alpha, fines_bypass=0.0, beta=0.0,
+                          *, checked: bool = True):
     """Fraction of each size to the oversize: 1 - E_oa with C = 1 - fines_bypass (eq (1), or
     eq (2) when the fish-hook parameter ``beta`` is not 0; beta must then be a number)."""
-    check.fraction(fines_bypass, "fines_bypass")
+    if checked:
+        check.fraction(fines_bypass, "fines_bypass")
     if not is_casadi(beta) and float(beta) == 0.0:
-        return 1.0 - whiten_efficiency(d_mm, d50c_mm, alpha, 1.0 - fines_bypass)
-    p = 1.0 - whiten_beta_efficiency(d_mm, d50c_mm, alpha, beta, 1.0 - fines_bypass)
+        return 1.0 - whiten_efficiency(d_mm, d50c_mm, alpha, 1.0 - fines_bypass,
+                                       checked=checked)
+    p = 1.0 - whiten_beta_efficiency(d_mm, d50c_mm, alpha, beta, 1.0 - fines_bypass,
+                                     checked=checked)
     if not is_casadi(p):
         import numpy as np
 
@@ -175,7 +181,8 @@ def partition_to_oversize(d_mm, d50c_mm, alpha, fines_bypass=0.0, beta=0.0):
 
 
 def screen_whiten(feed: Stream, *, d50c_mm, alpha, water_to_oversize, fines_bypass=0.0,
-                  beta=0.0, partition_size: str = "representative") -> dict[str, Stream]:
+                  beta=0.0, partition_size: str = "representative",
+                  checked: bool = True) -> dict[str, Stream]:
     """Split a stream on a screen or trommel by Whiten's curve.
 
     Parameters
@@ -194,9 +201,10 @@ def screen_whiten(feed: Stream, *, d50c_mm, alpha, water_to_oversize, fines_bypa
     {"oversize": Stream, "undersize": Stream}; oversize + undersize = feed per component and
     class to rounding.
     """
-    check.fraction(water_to_oversize, "water_to_oversize")
+    if checked:
+        check.fraction(water_to_oversize, "water_to_oversize")
     x = _partition_sizes(feed, partition_size)
-    p = partition_to_oversize(x, d50c_mm, alpha, fines_bypass, beta)
+    p = partition_to_oversize(x, d50c_mm, alpha, fines_bypass, beta, checked=checked)
     over, under = split_by_partition(feed, p, water_to_oversize)
     return {"oversize": over, "undersize": under}
 

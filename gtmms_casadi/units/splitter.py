@@ -27,14 +27,16 @@ def outlets(parameters: Mapping) -> tuple[str, ...]:
     return tuple(parameters["fractions"])
 
 
-def splitter(feed: Stream, fractions: Mapping[str, object]) -> dict[str, Stream]:
+def splitter(feed: Stream, fractions: Mapping[str, object],
+             *, checked: bool = True) -> dict[str, Stream]:
     """Split ``feed`` by ``fractions`` (outlet name -> fraction), eq (S1)."""
     names = list(fractions)
     if len(names) < 2:
         raise InputError(f"splitter: at least 2 outlets are needed, got {names}")
     values = [fractions[k] for k in names]
     numeric = [float(v) for v in values if not is_casadi(v)]
-    check.fraction(numeric, "splitter fractions")
+    if checked:
+        check.fraction(numeric, "splitter fractions")
     if len(numeric) == len(values) and abs(sum(numeric) - 1.0) > 1e-9:
         raise InputError(f"splitter fractions must sum to 1, they sum to {sum(numeric)!r}")
     out = {}

@@ -193,12 +193,13 @@ class Stream:
         s = self.solids_tph()
         return s / (s + self.water + guard_tph)
 
-    def solids_volume_m3ph(self, densities_t_m3: Sequence[float]):
+    def solids_volume_m3ph(self, densities_t_m3: Sequence[float], *, checked: bool = True):
         """Volume flow of solids (m3/h) with one density (t/m3) per component."""
         if len(densities_t_m3) != len(self.components):
             raise InputError(f"densities need one value per component "
                              f"({len(self.components)}), got {len(densities_t_m3)}")
-        check.positive(list(densities_t_m3), "densities_t_m3", "t/m3")
+        if checked:
+            check.positive(list(densities_t_m3), "densities_t_m3", "t/m3")
         out = 0.0
         for s, rho in zip(self.solids, densities_t_m3):
             out = out + total(s) / rho
