@@ -50,6 +50,7 @@ finite, a line search ends below :data:`MIN_STEP`, the factorisation is singular
 
 from __future__ import annotations
 
+import threading
 import warnings
 from dataclasses import dataclass
 
@@ -80,8 +81,8 @@ class BufferedFunction:
     ``fn(*args)`` copies the arguments (numpy arrays or floats, the sizes of the Function's
     dense inputs) into its input buffers, evaluates, and returns copies of the outputs'
     non-zeros (column-major, CasADi's order), or with :meth:`dense` an output as a dense
-    array.  Not thread-safe (one buffer per Function): one solver per thread, as the sweep's
-    workers have.
+    array.  One buffer per Function, so a lock serialises the calls (a sweep worker with
+    several threads shares its cached solvers between them).
     """
 
     def __init__(self, fn: ca.Function):
@@ -96,12 +97,14 @@ class BufferedFunction:
         self._shapes = [(fn.sparsity_out(i).size1(), fn.sparsity_out(i).size2(),
                          fn.sparsity_out(i).is_dense()) for i in range(fn.n_out())]
         self._scatter = {}
+        self._lock = threading.Lock()
 
     def __call__(self, *args) -> list[np.ndarray]:
-        for buf, value in zip(self._args, args):
-            buf[:] = np.ravel(np.asarray(value, dtype=float))
-        self._eval()
-        return [r.copy() for r in self._res]
+        with self._lock:
+            for buf, value in zip(self._args, args):
+                buf[:] = np.ravel(np.asarray(value, dtype=float))
+            self._eval()
+            return [r.copy() for r in self._res]
 
     def dense(self, values: np.ndarray, i: int) -> np.ndarray:
         """Output ``i``'s non-zeros ``values`` as a dense (rows, columns) array."""

@@ -119,3 +119,17 @@ def test_buffered_function_matches_the_plain_call():
     assert np.array_equal(buffered.dense(b, 1), np.array(fn(v)[1]))
     a2, _ = buffered(2 * v)                   # the outputs are copies, not the buffers
     assert np.array_equal(a, np.array(fn(v)[0]).ravel()) and a2[0] == 2.0
+
+
+def test_one_solver_shared_by_threads_gives_each_its_own_answer(small):
+    """The buffered evaluations are shared by every solve of a solver (a sweep worker with
+    several threads shares its cached solvers): calls are serialised, answers not mixed."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    model, solver, ipopt = small
+    feeds = [30.0, 34.0, 38.0, 32.0, 36.0, 31.0]
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        got = list(pool.map(lambda f: solver.solve(model.inputs(feed_rate=f)), feeds))
+    for f, ss in zip(feeds, got):
+        assert ss.feed_rate_tph == f
+        assert _same_state(ss, ipopt.solve(model.inputs(feed_rate=f)))
