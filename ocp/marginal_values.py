@@ -15,8 +15,8 @@ passing curve at T (envelope theorem).  Units of the marginal value: the objecti
 kW of a mill's power limit, per percentage point of filling, per mm of P80 target, per % of
 blend, per % of critical speed, per mm of crusher setting or screen cut, per t/h of water.
 
-Which mill is the bottleneck: of the mills with an active power or filling limit, the one
-whose limit is worth most per 1 % of the limit (|dJ*/db| b / 100: a kW and a point of
+Which mill is the bottleneck (:func:`ocp.optimisation_result.bottleneck`): of the mills with
+an active power or filling limit, the one whose limit is worth most per 1 % of the limit (|dJ*/db| b / 100: a kW and a point of
 filling are not comparable, a per cent of each is); none when no mill limit binds (the
 optimum is then set by the product size or a decision's bound, which the report names).
 
@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .optimisation_result import ConstraintReport
+from .optimisation_result import ConstraintReport, bottleneck, mill_figures  # noqa: F401
 from .optimisation_spec import PRODUCT_ROWS
 
 #: Relative distance to a limit under which a constraint counts as active.
@@ -37,15 +37,6 @@ ACTIVE_TOL = 1e-5
 
 def _at(value: float, limit: float) -> bool:
     return bool(abs(value - limit) <= ACTIVE_TOL * max(1.0, abs(limit)))
-
-
-def mill_figures(ss) -> tuple[list[float], list[float]]:
-    """Every mill's net power (kW) and filling at a steady state, the primary mill first."""
-    o = ss.outputs
-    if "mill_power_kw" in o:
-        return ([float(v) for v in np.atleast_1d(o["mill_power_kw"])],
-                [float(v) for v in np.atleast_1d(o["mill_filling"])])
-    return [float(ss.power_kw)], [float(ss.filling)]
 
 
 def constraint_reports(opt, spec, r, xo, lam_g, lam_x, ss, g_spec) -> list:
@@ -150,19 +141,3 @@ def _bound_reports(opt, r, xo, lam_x, to_objective) -> list:
             float(lam), float(to_objective * lam / d.ref), f"{unit} per {d.unit_label}",
             mill=None, unit_name=d.unit))
     return rows
-
-
-def bottleneck(constraints) -> dict | None:
-    """The mill whose active power or filling limit is worth most per 1 % of the limit
-    (module docstring); None when no mill limit binds."""
-    best = None
-    for c in constraints:
-        if not (c.active and c.kind in ("power", "filling") and c.mill):
-            continue
-        per_percent = abs(c.marginal) * (c.limit * (100.0 if c.kind == "filling" else 1.0)) \
-            / 100.0
-        if best is None or per_percent > best["per_percent_of_limit"]:
-            best = {"mill": c.mill, "limit": c.name, "kind": c.kind, "value": c.value,
-                    "limit_value": c.limit, "marginal": c.marginal,
-                    "marginal_unit": c.marginal_unit, "per_percent_of_limit": per_percent}
-    return best

@@ -76,9 +76,7 @@ class OptimisationResult:
     @property
     def bottleneck(self) -> dict | None:
         """The mill whose active limit is worth most per 1 % of the limit, or None
-        (:func:`ocp.marginal_values.bottleneck`)."""
-        from .marginal_values import bottleneck
-
+        (:func:`bottleneck`)."""
         return bottleneck(self.constraints)
 
     @property
@@ -143,8 +141,6 @@ class OptimisationResult:
 
     def _mills_report(self) -> dict:
         """Each mill at the optimum: speed, power and filling with their limits."""
-        from .marginal_values import mill_figures
-
         powers, fillings = mill_figures(self.steady_state)
         limits = {(c.kind, c.mill): c for c in self.constraints if c.mill}
         out = {}
@@ -278,3 +274,28 @@ class TradeOff:
 
     def report(self) -> dict:
         return {"variable": self.variable, "unit": self.unit, "points": self.rows()}
+
+
+def mill_figures(ss) -> tuple[list[float], list[float]]:
+    """Every mill's net power (kW) and filling at a steady state, the primary mill first."""
+    o = ss.outputs
+    if "mill_power_kw" in o:
+        return ([float(v) for v in np.atleast_1d(o["mill_power_kw"])],
+                [float(v) for v in np.atleast_1d(o["mill_filling"])])
+    return [float(ss.power_kw)], [float(ss.filling)]
+
+
+def bottleneck(constraints) -> dict | None:
+    """The mill whose active power or filling limit is worth most per 1 % of the limit
+    (module docstring); None when no mill limit binds."""
+    best = None
+    for c in constraints:
+        if not (c.active and c.kind in ("power", "filling") and c.mill):
+            continue
+        per_percent = abs(c.marginal) * (c.limit * (100.0 if c.kind == "filling" else 1.0)) \
+            / 100.0
+        if best is None or per_percent > best["per_percent_of_limit"]:
+            best = {"mill": c.mill, "limit": c.name, "kind": c.kind, "value": c.value,
+                    "limit_value": c.limit, "marginal": c.marginal,
+                    "marginal_unit": c.marginal_unit, "per_percent_of_limit": per_percent}
+    return best
