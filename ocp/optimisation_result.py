@@ -106,6 +106,9 @@ class OptimisationResult:
             "mills": self._mills_report(),
             "settings": {k: dict(v) for k, v in self.settings.items()},
             "bottleneck": self.bottleneck,
+            # what binds besides the fixed decisions (the bottleneck's context, or what sets
+            # the optimum when no mill limit binds)
+            "optimum_set_by": [c.name for c in self.active if "fixed" not in c.name],
             "spec": _spec_dict(self.spec),
             "steady_state": self.steady_state.report(),
         }

@@ -62,6 +62,7 @@ def test_the_configured_circuit_converges_and_names_its_bottleneck(base):
     assert b["mill"] == "sag" and b["kind"] == "filling"
     report = base.report()
     assert report["bottleneck"]["mill"] == "sag"
+    assert report["optimum_set_by"] == ["filling sag"]
     assert set(report["mills"]) == {"sag", "ball_mill"}
     assert report["mills"]["ball_mill"]["filling_limit"] is None     # its ball filling
     assert "bottleneck: sag" in base.summary()
