@@ -22,7 +22,11 @@ from .errors import GTMMSError
 
 #: gcc flags, memory cap for gcc, and where compiled libraries are kept (by hash of their C
 #: source) across runs.
-JIT_FLAGS = ("-O1",)   # measured: -O2 compiles ~2x longer for no faster residual
+#: measured on the LKAB residual (78k instructions, 1.6 MB of C): 0.348 / 0.349 / 0.337 ms
+#: per evaluation at -O1 / -O2 / -O3 -march=native -fno-math-errno, compile 33 / 47 / 60 s;
+#: straight-line code of that size is bound by fetching its instructions, not by the
+#: optimiser, so -O1 stays
+JIT_FLAGS = ("-O1",)
 JIT_MEMORY_BYTES = 6 << 30
 JIT_CACHE_DIR = os.environ.get("GTMMS_JIT_CACHE") or os.path.join(
     os.path.expanduser("~"), ".cache", "gtmms_casadi")

@@ -440,8 +440,9 @@ class Simulator:
     the integrated interval.
 
     jit: evaluate the residual and quadrature as C compiled by gcc (:data:`JIT_FUNCTIONS`),
-    kept in :data:`gtmms_casadi.jit.JIT_CACHE_DIR` for later runs.  Off by default: on the 294-state LKAB
-    model it saved ~10 % of a start-up for ~10 s of compiling (benchmarks/bench_mill.py).
+    kept in :data:`gtmms_casadi.jit.JIT_CACHE_DIR` for later runs.  Off by default: on the
+    294-state LKAB model it makes a start-up ~1.4x faster (0.55 -> 0.41 s CPU) for ~10-30 s
+    of compiling, paid back after ~30 start-ups (``benchmarks/bench_simulate.py``).
     """
 
     def __init__(self, model: MillModel, integrator_options: dict | None = None,
