@@ -434,6 +434,7 @@ class CondensedMPC(SQPProblem):
         if s.terminal:
             rows.append(("terminal", N - 1))
         self.rows = rows
+        self._row_arrays(rows)
         self.ne = ne = len(rows)
         self.nV = nV = nb * nv
         self.nq = nV + ne
@@ -466,6 +467,18 @@ class CondensedMPC(SQPProblem):
             self.qp = ca.conic("cmpc_qp", o.qp_solver,
                                {"h": ca.Sparsity.dense(self.nq, self.nq),
                                 "a": ca.Sparsity.dense(self.n_rows, self.nq)}, opts)
+
+    def _row_arrays(self, rows):
+        """Per output row its sample, output column (of Prediction.y), sign over its slack
+        unit and kind index (of ocp.mpc.CONSTRAINTS): :meth:`_violations` vectorised."""
+        kinds = np.array([CONSTRAINTS.index(kind) for kind, _ in rows], dtype=int)
+        column = {"filling": 0, "power": 1, "product": 2, "terminal": 3}
+        sgn = {"filling": 1.0, "power": 1.0, "product": -1.0, "terminal": -1.0}
+        self._row_k = np.array([k for _, k in rows], dtype=int)
+        self._row_o = np.array([column[kind] for kind, _ in rows], dtype=int)
+        self._row_sign = np.array([sgn[kind] for kind, _ in rows]) / SLACK_UNIT[kinds]
+        self._row_kind = kinds
+        self._terminal = np.flatnonzero(kinds == CONSTRAINTS.index("terminal"))
 
     def _plan(self, V, ctx) -> np.ndarray:
         """The (N, 4) per-sample move plan (feed t/h, planned share, speed, water t/t) of the
@@ -536,27 +549,23 @@ class CondensedMPC(SQPProblem):
         Y = pred.y
         bias = ctx["bias"]
         feed = self._plan(V, ctx)[:, 0]
-        c = np.empty(self.ne)
-        J = np.zeros((self.ne, self.nV)) if with_jacobian else None
         dYV = self._dY_dV(pred) if with_jacobian else None
         i_feed, mv_feed = self._mv("feed_rate")
-        # (output, limit with the bias, sign): c = sign (y - limit) / unit
-        spec = {"filling": (0, s.max_filling - bias[0], 1.0),
-                "power": (1, self.max_power_kw - bias[1], 1.0),
-                "product": (2, s.product_passing - bias[2], -1.0)}
-        for r, (kind, k) in enumerate(self.rows):
-            unit = SLACK_UNIT[CONSTRAINTS.index(kind)]
-            if kind == "terminal":   # the feed does not exceed the product (load not rising)
-                o, sign = 3, -1.0 / unit
-                c[r] = (feed[k] - Y[k, 3]) / unit
-            else:
-                o, limit, sgn = spec[kind]
-                sign = sgn / unit
-                c[r] = sign * (Y[k, o] - limit)
-            if with_jacobian:
-                J[r] = sign * dYV[k, o]
-                if kind == "terminal" and mv_feed is not None:
-                    J[r, self._block(i_feed)] += mv_feed.scale * self.B[k] / SLACK_UNIT[3]
+        # c = sign (y - limit) / unit, the limits with the bias; the terminal row (the feed
+        # does not exceed the product: load not rising) c = (F_k - product_k) / unit
+        limits = np.array([s.max_filling - bias[0], self.max_power_kw - bias[1],
+                           s.product_passing - bias[2], 0.0])
+        k, o, sign = self._row_k, self._row_o, self._row_sign
+        c = sign * (Y[k, o] - limits[self._row_kind])
+        t = self._terminal
+        if t.size:
+            c[t] = (feed[k[t]] - Y[k[t], 3]) / SLACK_UNIT[3]
+        J = None
+        if with_jacobian:
+            J = sign[:, None] * dYV[k, o]
+            if t.size and mv_feed is not None:
+                J[np.ix_(t, np.arange(self.nV)[self._block(i_feed)])] += (
+                    mv_feed.scale * self.B[k[t]] / SLACK_UNIT[3])
         return c, J
 
     def _merit(self, pred: Prediction, V, ctx):
