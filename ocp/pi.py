@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gtmms_casadi import validation as check
-from gtmms_casadi.errors import InputError
+from gtmms_casadi.errors import InputError, SolverError
 
 
 @dataclass
@@ -82,6 +82,48 @@ def fit_fopdt(t_h, response, step_size: float, theta_h: float = 0.0) -> FOPDT:
     fit = least_squares(residual, np.log([gain0, tau0]))
     gain, tau = (float(v) for v in np.exp(fit.x))
     return FOPDT(gain=gain, tau_h=tau, theta_h=float(theta_h))
+
+
+def feed_at_filling(solve, target: float, lo_tph: float, hi_tph: float, *,
+                    tol: float = 1e-4, max_iter: int = 40, cache: dict | None = None):
+    """The steady state whose filling (fraction of the mill volume) is within ``tol`` of
+    ``target``: bisection on the feed rate (t/h) between lo_tph and hi_tph, the filling
+    rising with the feed (a feed without a steady state, a SolverError of ``solve``, counts
+    as too high).  Returns that steady state, or the last one found after ``max_iter``
+    halvings, or None if no feed had one.
+
+    solve(feed_tph, guess): the steady state (with ``.filling``) at a feed, from the
+    steady state ``guess`` (None: cold).  cache: a dict kept by the caller across calls
+    (same solve, same bracket): feed -> steady state or None (no steady state).  The
+    bisections of nearby targets start from the same bracket and share their first
+    midpoints exactly, so a cached point is the same comparison the solve would give;
+    the PI set-point search of the closed loop (a target per back-off tried) solves ~half
+    as many steady states with it.
+    """
+    lo, hi = float(lo_tph), float(hi_tph)
+    guess = ss = None
+    for _ in range(max_iter):
+        mid = 0.5 * (lo + hi)
+        if cache is not None and mid in cache:
+            trial = cache[mid]
+        else:
+            try:
+                trial = solve(mid, guess)
+            except SolverError:
+                trial = None
+            if cache is not None:
+                cache[mid] = trial
+        if trial is None:
+            hi = mid
+            continue
+        guess = ss = trial
+        if ss.filling > target:
+            hi = mid
+        else:
+            lo = mid
+        if abs(ss.filling - target) < tol:
+            break
+    return ss
 
 
 class PIController:
