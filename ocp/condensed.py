@@ -211,6 +211,11 @@ class CondensedOptions:
         (:attr:`ocp.prediction.Prediction.lu_distance`) is redone with Jacobians at the
         solutions (one more prediction, without Newton iterations) before the step is called
         converged.  None (default): the test is made with the sensitivities the iterate has.
+    jit: the implicit-Euler residual compiled by gcc (:mod:`estimation.implicit_euler`,
+        "Compiled residual"; cached on disk by the hash of its C source): the same moves to
+        the bit, the step ~17 % less CPU on LKAB, for one compile per model, parameter set
+        and machine (14-70 s on LKAB, by the load; the parameters are constants of the C:
+        the multi-stage tree's hardness branches compile one library each).  Default False.
     """
 
     qp_solver: str = "qpoases"
