@@ -86,7 +86,11 @@ FeedRateMPC's on 12 recorded closed-loop states, and FeedRateMPC's feed sequence
 in the 6 h loop.  Over the 72 states of that loop, every step converged (``bench_mpc.py
 --step-time``, the 2 cores shared with other jobs, load average 3.7): CPU time per step
 0.083 s median, 0.137 s p95, 0.163 s max (wall 0.133 / 0.231 / 0.284 s), against 0.127 /
-0.197 / 0.216 s before the Jacobian reuse; docs/mpc.md, "Step time".
+0.197 / 0.216 s before the Jacobian reuse; docs/mpc.md, "Step time".  With Newton to 1e-8
+and the compiled residual (``jit``; ``bench_mpc.py --skip-states --step-time``, load 12):
+CPU 0.070 / 0.114 / 0.137 s against 0.086 / 0.138 / 0.172 s for the options before
+(Newton to 1e-9, the residual in CasADi's virtual machine), timed alternately, the same
+201 SQP iterations, every step converged, first moves within 6e-8 t/h.
 The SQP iteration itself (acceptance, watchdog, line search, limits, the step's outcome)
 is :mod:`ocp.sqp`, shared with :mod:`ocp.multistage`.
 
