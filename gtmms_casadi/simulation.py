@@ -362,9 +362,10 @@ class _Engine:
     """One SUNDIALS integrator plugin over the normalised interval [0, 1], for any grid.
 
     ``starts`` maps a way of starting (see :data:`IDAS_STARTS`) to its integrator options.
-    The first integrator built (first start, over [0, 1]) creates the residual, Jacobian and
-    quadrature functions; the integrators of other starts and output grids reuse them
-    through CasADi's ``cache`` option, so a new grid costs no symbolic differentiation.
+    The first integrator built (first start, over [0, 1]) creates the residual and
+    quadrature functions (the Jacobian, :func:`_structured_jacobian`, is handed in through
+    ``functions``); the integrators of other starts and output grids reuse them through
+    CasADi's ``cache`` option, so a new grid costs no symbolic differentiation.
     """
 
     def __init__(self, plugin: str, dae: dict, starts: dict[str, dict], user_options: dict,
