@@ -127,8 +127,7 @@ def _methods_in_process(ctx, tasks, repeats: int) -> None:
     solvers = {key: {"newton": e.solver, "ipopt": SteadyStateSolver(e.model, method="ipopt")}
                for key, e in _ENGINES.items()}
     n = sum(len(ids) for ids, _, _ in tasks)
-    walls, cpus, statuses, methods = {"newton": [], "ipopt": []}, {"newton": [], "ipopt": []}, \
-        {}, {}
+    walls, cpus, statuses = {"newton": [], "ipopt": []}, {"newton": [], "ipopt": []}, {}
     for _ in range(repeats):
         for name in ("newton", "ipopt"):
             for key, e in _ENGINES.items():
