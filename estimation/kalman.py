@@ -13,7 +13,14 @@ section 1.5: offset-free estimation with an integrating disturbance model):
 with s_k the planned (or commanded) share.  Optionally (``hardness_noise`` > 0) the ore's
 hardness factor h - a factor on the 4D normaliser E_top (kWh/t) of every component, > 1
 harder - is a second random walk, h_{k+1} = h_k + w_h, entering Phi and h through the model's
-parameters (E_top x h): the filter then estimates the hardness the plant does not measure.  Prediction integrates the model's ODE over one
+parameters (E_top x h): the filter then estimates the hardness the plant does not measure.
+Optionally (``p80_bias_noise`` > 0) an output disturbance b on the P80 (mm), a random walk
+b_{k+1} = b_k + w_b that does not enter the dynamics, is added to the model's P80 in the
+measurement, y_P80 = P80(x, u) + b (an integrating output disturbance; Pannocchia and
+Rawlings 2003): with a controller model that is not the plant, the P80 the model gives at the
+plant's hold-up differs from the measured one, and without b the filter moves the hold-up
+and the share to explain it, away from what the weight and the power say (docs/mpc.md,
+"Offset-free control with a coarser controller model").  Prediction integrates the model's ODE over one
 sample with CVODES (:class:`gtmms_casadi.simulation.Simulator`); the covariance is propagated
 with the discretised Jacobian of the augmented system,
 
@@ -142,6 +149,11 @@ class ExtendedKalmanFilter:
         (the model's own) with standard deviation ``p0_h``; 0 (default): not estimated,
         the filter as before.  The estimate is ``hardness``, kept in
         :data:`HARDNESS_RANGE`.
+    p0_h: initial standard deviation of the hardness factor.
+    p80_bias_noise: random-walk intensity of an output bias on the measured P80 (mm per
+        sqrt(h)); > 0 appends the bias b (mm; started at 0 with standard deviation
+        ``p0_b``) to the state, last: y_P80 = P80(x, u) + b; 0 (default): none.  The
+        estimate is ``p80_bias``.
     """
 
     def __init__(self, model: MillModel, x0, d0: float, sample_h: float, *, p=None,
@@ -149,7 +161,8 @@ class ExtendedKalmanFilter:
                  state_noise_rel: float = 0.05, disturbance_noise: float = 0.1,
                  x_scale=None, p0_rel: float = 0.1, p0_d: float = 0.1,
                  integrator_options: dict | None = None, hardness_noise: float = 0.0,
-                 hardness_index=None, p0_h: float = 0.03, simulator: Simulator | None = None):
+                 hardness_index=None, p0_h: float = 0.03, simulator: Simulator | None = None,
+                 p80_bias_noise: float = 0.0, p0_b: float = 0.1):
         self.model = model
         L = model.layout
         self.nx = L.state.size
@@ -182,12 +195,8 @@ class ExtendedKalmanFilter:
         self.hardness_index = (hardness_parameter_index(model, None, "hardness_index")
                                if hardness_index is None
                                else np.asarray(hardness_index, dtype=int))
-        q_extra = [disturbance_noise ** 2] + ([hardness_noise ** 2]
-                                              if self.estimates_hardness else [])
-        p_extra = [p0_d ** 2] + ([p0_h ** 2] if self.estimates_hardness else [])
-        self.Q = np.diag(np.concatenate([(state_noise_rel * scale) ** 2,
-                                         q_extra])) * self.sample_h
-        self.P = np.diag(np.concatenate([(p0_rel * scale) ** 2, p_extra]))
+        self._augment(state_noise_rel, p0_rel, (disturbance_noise, p0_d),
+                      (hardness_noise, p0_h), (p80_bias_noise, p0_b))
         if simulator is not None:
             if simulator.model is not model or integrator_options is not None:
                 raise InputError("simulator: must be a Simulator of the filter's own model, "
@@ -205,6 +214,26 @@ class ExtendedKalmanFilter:
                             if cfg.feed["rate_tph"] > 0 else 0.0)
         self._u4 = mill_inputs(model, self.component)
         self._build_jacobians(model)
+
+    def _augment(self, state_noise_rel, p0_rel, share, hardness, p80_bias):
+        """Q and the initial P of the augmented state: hold-ups, share[, hardness][, P80
+        bias] (each of the last three given as (random-walk intensity, initial standard
+        deviation); the hardness and the bias appear when their intensity is > 0).  The
+        disturbances that enter the dynamics are the first ``n_dyn`` after the hold-ups;
+        the P80 bias, if any, is last (``i_bias``)."""
+        check.non_negative(p80_bias[0], "p80_bias_noise (mm per sqrt(h))")
+        check.positive(hardness[1], "p0_h")
+        check.positive(p80_bias[1], "p0_b (mm)")
+        self.estimates_p80_bias = p80_bias[0] > 0
+        self.p80_bias = 0.0
+        self.n_dyn = 1 + int(self.estimates_hardness)
+        self.i_bias = self.nx + self.n_dyn if self.estimates_p80_bias else None
+        extra = [share] + ([hardness] if self.estimates_hardness else []) + (
+            [p80_bias] if self.estimates_p80_bias else [])
+        self.Q = np.diag(np.concatenate([(state_noise_rel * self.x_scale) ** 2,
+                                         [q ** 2 for q, _ in extra]])) * self.sample_h
+        self.P = np.diag(np.concatenate([(p0_rel * self.x_scale) ** 2,
+                                         [p0 ** 2 for _, p0 in extra]]))
 
     def _build_jacobians(self, model: MillModel):
         """The two CasADi functions of (x, F, share, speed, water, hardness) the filter
@@ -284,7 +313,8 @@ class ExtendedKalmanFilter:
         n, nd = self.nx, self.P.shape[0] - self.nx
         aug = np.zeros((n + nd, n + nd))
         aug[:n, :n] = A
-        aug[:n, n:] = Bd.reshape(n, nd)
+        # the P80 bias does not enter the dynamics: its column stays zero
+        aug[:n, n:n + self.n_dyn] = Bd.reshape(n, self.n_dyn)
         Phi = expm(aug * self.sample_h)
         u = np.array(self._u(feed_tph, share).full()).ravel()
         # Simulator.step checks the hold-ups (integration error set to zero, a clearly
@@ -304,6 +334,11 @@ class ExtendedKalmanFilter:
                           for v in self._meas(*self._args(self.x, feed_tph, share)))
         H = np.hstack([Hx, Hd.reshape(Hx.shape[0], -1)])
         y_pred = y_pred.ravel()
+        if self.estimates_p80_bias:
+            col = np.zeros((H.shape[0], 1))
+            col[MEASUREMENTS.index("p80_mm")] = 1.0
+            H = np.hstack([H, col])
+            y_pred[MEASUREMENTS.index("p80_mm")] += self.p80_bias
         innovation = y - y_pred
         S = H @ self.P @ H.T + self.R
         K = np.linalg.solve(S, H @ self.P).T
@@ -314,6 +349,8 @@ class ExtendedKalmanFilter:
             # kept inside the factors the model is defined for (a projection, as the share's)
             self.hardness = float(np.clip(self.hardness + delta[self.nx + 1],
                                           *HARDNESS_RANGE))
+        if self.estimates_p80_bias:
+            self.p80_bias = float(self.p80_bias + delta[self.i_bias])
         # Joseph form: keeps P symmetric positive definite under round-off
         IKH = np.eye(self.P.shape[0]) - K @ H
         self.P = IKH @ self.P @ IKH.T + K @ self.R @ K.T
@@ -330,8 +367,11 @@ class ExtendedKalmanFilter:
         # an EKF update has no iteration to converge: a failure raises (SolverError from the
         # prediction's integrator, InputError on bad data)
         extra = ({"hardness": self.hardness,
-                  "sigma_hardness": float(np.sqrt(self.P[-1, -1]))}
+                  "sigma_hardness": float(np.sqrt(self.P[self.nx + 1, self.nx + 1]))}
                  if self.estimates_hardness else {})
+        if self.estimates_p80_bias:
+            extra.update(p80_bias_mm=self.p80_bias,
+                         sigma_p80_bias_mm=float(np.sqrt(self.P[self.i_bias, self.i_bias])))
         return EstimatorStep(x=self.x.copy(), d=self.d,
                              sigma_d=float(np.sqrt(self.P[self.nx, self.nx])), extra=extra,
                              innovation=innovation, y_predicted=y_pred, update_s=dt,
