@@ -18,8 +18,6 @@ Units: flow t/h, mass t.
 
 from __future__ import annotations
 
-import numpy as np
-
 from .stream import Stream
 
 KIND = "gtmms_mill"
