@@ -307,7 +307,7 @@ def compare_step_time(loop, calls, tight=None, variants=DEFAULT_VARIANTS):
               f"{its.sum()} (steps of 1/2/3/4/5+ iterations: "
               f"{'/'.join(str(int(np.sum(its == k))) for k in (1, 2, 3, 4))}/"
               f"{int(np.sum(its >= 5))}); Jacobians {sum(r[3] for r in rows)}, residuals "
-              f"{sum(r[4] for r in rows)}; first moves vs {ref}: max |dF1| {dF:.4f} t/h",
+              f"{sum(r[4] for r in rows)}; first moves vs {ref}: max |dF1| {dF:.2g} t/h",
               flush=True)
     return res
 
