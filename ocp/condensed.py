@@ -203,7 +203,7 @@ class CondensedOptions:
         a new Jacobian at the guess (:mod:`estimation.implicit_euler`); its sensitivities
         then come from that LU.  None: a new Jacobian at every step's guess (the controller
         before the step-time work of issue 21, kept for comparison: benchmarks/bench_mpc.py
-        --compare).  Default 0.01 (docs/mpc.md, "Step time").
+        --step-time --variants "before (866eb9e),today").  Default 0.01 (docs/mpc.md, "Step time").
     carry_correction: at a new sample, start each step's Newton from its shifted guess plus
         the correction Newton made to the previous step's guess (the state estimate's
         correction persists over a step in the slow hold-ups): 5.3 -> 4.9 Newton iterations
