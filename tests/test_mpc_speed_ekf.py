@@ -5,13 +5,13 @@ with and without the hardness state, at a steady state and away from it."""
 import casadi as ca
 import numpy as np
 import pytest
+from reference_configs import small_mill
 
+from estimation.inputs import with_hardness
+from estimation.kalman import ExtendedKalmanFilter, share_inputs
 from gtmms_casadi.config import parse_config
 from gtmms_casadi.mill import MillModel
 from gtmms_casadi.steady_state import SteadyStateSolver
-from estimation.inputs import with_hardness
-from estimation.kalman import ExtendedKalmanFilter, share_inputs
-from reference_configs import small_mill
 
 DT = 5.0 / 60.0
 

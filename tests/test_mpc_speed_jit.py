@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from reference_configs import small_mill
 
-import gtmms_casadi.jit as jit
+from gtmms_casadi import jit
 from gtmms_casadi.config import parse_config
 from gtmms_casadi.errors import InputError
 from gtmms_casadi.mill import MillModel

@@ -6,15 +6,15 @@ inside their noise, every update converged as before."""
 
 import numpy as np
 import pytest
+from reference_configs import small_mill
 
+from estimation.kalman import measurement_function, share_inputs
+from estimation.mhe import MHEOptions, MovingHorizonEstimator
 from gtmms_casadi.config import parse_config
 from gtmms_casadi.errors import InputError
 from gtmms_casadi.mill import MillModel
 from gtmms_casadi.simulation import Simulator
 from gtmms_casadi.steady_state import SteadyStateSolver
-from estimation.kalman import measurement_function, share_inputs
-from estimation.mhe import MHEOptions, MovingHorizonEstimator
-from reference_configs import small_mill
 
 DT = 5.0 / 60.0
 PLANNED = 0.15
