@@ -188,11 +188,20 @@ def _segment_sweep(L, r, feed, water_in, new) -> None:
     a = -b * s[:, :, None, :]
     diag = np.arange(L.n)
     a[:, :, diag, diag] += t + s
+    _positive_diagonals(a, diag)
     hold = np.zeros((L.C, L.K, L.n))
     inflow = np.asarray(feed, dtype=float)
     for k in range(L.K):
         for c in range(L.C):
-            hold[c, k] = _solve_lower(a[c, k], inflow[c])
+            # LAPACK's triangular solve directly: scipy's solve_triangular wrapper costs
+            # ~20 us a call, five times the solve, and the guess makes C K of them a sweep
+            sol, info = lapack.dtrtrs(a[c, k], inflow[c], lower=1)
+            if info != 0:
+                raise SolverError("the cold-start guess met a singular segment balance (a "
+                                  "size class with neither breakage nor transport)",
+                                  "singular_guess")
+            hold[c, k] = sol
+        hold[:, k] = np.maximum(hold[:, k], 0.0)
         inflow = t[:, k] * hold[:, k]
     block = L.state.slice("holdup")
     new[block] = hold.ravel()
@@ -204,16 +213,11 @@ def _segment_sweep(L, r, feed, water_in, new) -> None:
         w_flow = tw * wk
 
 
-def _solve_lower(a: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Lower-triangular solve of the guess (the caller checks that a and rhs are finite)."""
-    diag = np.diag(a).copy()
-    if np.any(diag <= 0):
-        a = a.copy()
-        a[np.diag_indices_from(a)] = np.maximum(diag, 1e-9)
-    # LAPACK's triangular solve directly: scipy's solve_triangular wrapper costs ~20 us a
-    # call, five times the solve, and the guess makes C K of them per sweep
-    sol, info = lapack.dtrtrs(a, rhs, lower=1)
-    if info != 0:
-        raise SolverError("the cold-start guess met a singular segment balance (a size "
-                          "class with neither breakage nor transport)", "singular_guess")
-    return np.maximum(sol, 0.0)
+def _positive_diagonals(a: np.ndarray, diag: np.ndarray) -> None:
+    """In place: a segment balance (C, K, n, n) with a diagonal entry <= 0 (a class that
+    neither breaks nor leaves) gets its diagonal raised to at least 1e-9 1/h, so that the
+    guess's triangular solve stays defined (the caller checks that a is finite)."""
+    d = a[:, :, diag, diag]
+    bad = np.any(d <= 0, axis=-1)
+    for c, k in np.argwhere(bad):
+        a[c, k, diag, diag] = np.maximum(d[c, k], 1e-9)
