@@ -217,9 +217,10 @@ class CondensedOptions:
         converged.  None (default): the test is made with the sensitivities the iterate has.
     jit: the implicit-Euler residual compiled by gcc (:mod:`estimation.implicit_euler`,
         "Compiled residual"; cached on disk by the hash of its C source): the same moves to
-        the bit, the step ~17 % less CPU on LKAB, for one compile per model, parameter set
-        and machine (14-70 s on LKAB, by the load; the parameters are constants of the C:
-        the multi-stage tree's hardness branches compile one library each).  Default False.
+        the bit, the step ~13 % less CPU on LKAB (bench_mpc.py --step-time), for one
+        compile per model, parameter set and machine (14-70 s on LKAB, by the load; the
+        parameters are constants of the C: the multi-stage tree's hardness branches compile
+        one library each).  Default False.
     """
 
     qp_solver: str = "qpoases"
