@@ -8,7 +8,7 @@ docstring states the problem); units t/h, kW, mm, fraction of critical.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -74,7 +74,7 @@ class SpecResolution:
         for r, t in enumerate(spec.product):
             row = C if t.component is None else self._component(t.component, "product target")
             # passing_at of the identity: the interpolation weights of the passing values
-            prod_w[r, row] = m.passing_at(np.eye(n), t.size_mm)
+            prod_w[r, row] = self._product_weights(t)
             levels[r] = t.percent / 100.0
         lo, hi = self._blend_bounds(spec)
         F0 = self.feed_ref
@@ -96,6 +96,37 @@ class SpecResolution:
                       spec.filling_max, lo, hi, f_lo, f_hi, s_lo, s_hi)
         self._resolve_circuit(spec, r, named)
         return r
+
+    def _product_weights(self, t) -> np.ndarray:
+        """The interpolation weights of the passing values at a product target's size
+        (``passing_at`` of the identity); a size outside the sieves is an InputError naming
+        the option (--p80-max or --passing), the allowed range and the value."""
+        sieves = self.model.sizes.sieves
+        lo, hi = float(sieves[-1]), float(sieves[0])
+        if not (lo <= t.size_mm <= hi):
+            option = "--p80-max" if t.kind == "p80" else "--passing"
+            raise InputError(f"product target {t.label!r} ({option}): size {t.size_mm:g} mm "
+                             f"outside the sieve range [{lo:.4g}, {hi:.4g}] mm of the size "
+                             f"grid")
+        return self.model.passing_at(np.eye(self.n), t.size_mm)
+
+    def _named_spec(self, spec: OptimisationSpec) -> OptimisationSpec:
+        """``spec`` with every unit left unnamed (the key None: the circuit's only unit of
+        its kind) replaced by that unit's name, so that the result's ``spec`` names it."""
+        mills = [row.name for row in self.mills]
+        changes = {}
+        for field_name, choices, what, option in (
+                ("mill_speed_bounds", mills, "mill", "--speed-bounds"),
+                ("mill_power_max_kw", mills, "mill", "--power-max"),
+                ("mill_filling_max", mills, "mill", "--filling-max")):
+            changes[field_name] = named_unit(getattr(spec, field_name), choices, what, option)
+        for kind, field_name, what in (("crusher", "crusher_setting_bounds", "crusher"),
+                                       ("screen", "screen_cut_bounds", "screen"),
+                                       ("water", "water_bounds", "sump or mixer")):
+            units = [d.unit for d in self.decisions if d.kind == kind]
+            changes[field_name] = named_unit(getattr(spec, field_name), units, what,
+                                             DECISION_OPTIONS[kind])
+        return replace(spec, **changes)
 
     def _blend_bounds(self, spec):
         """No bounds given: the optimum for the ore the mill gets, the config's blend fixed

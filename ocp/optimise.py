@@ -265,7 +265,7 @@ class ThroughputOptimiser(SpecResolution, StartPoint, InfeasibilityDiagnosis, Op
         model's speed domain).  ``progress``: one line per IPOPT iteration on stderr
         (iteration, objective in its unit, largest scaled constraint violation).
         """
-        spec = OptimisationSpec() if spec is None else spec
+        spec = self._named_spec(OptimisationSpec() if spec is None else spec)
         r = self._resolve(spec)
         t0 = time.perf_counter()
         ss0 = self._start(r, start)

@@ -205,3 +205,21 @@ def test_cli_options_make_the_circuit_spec():
                                        "--screen-cut", "9:20"])
     with pytest.raises(InputError, match="--screen-cut: the unnamed value given twice"):
         spec_from_args(twice)
+
+
+def test_the_result_names_the_unit_left_unnamed(opt, base):
+    """`--crusher-setting 8:12` (no UNIT=): the JSON's spec wrote the key as "null" (the
+    spec's None) instead of the circuit's only crusher."""
+    res = opt.solve(OptimisationSpec(crusher_setting_bounds={None: (8.0, 12.0)}), start=base)
+    spec = res.report()["spec"]
+    assert spec["crusher_setting_bounds_mm"] == {"crusher": [8.0, 12.0]}
+    assert res.spec.crusher_setting_bounds == {"crusher": (8.0, 12.0)}
+
+
+@pytest.mark.parametrize("target, option", [(ProductTarget.p80(0.01), "--p80-max"),
+                                            (ProductTarget(500.0, 80.0), "--passing")])
+def test_a_product_size_outside_the_grid_names_the_option(opt, target, option):
+    """The message was "size 0.01 mm outside the sieve range ...", naming no option."""
+    with pytest.raises(InputError, match=rf"\({option}\): size .* outside the sieve range "
+                                         r"\[0\.04488, 130\] mm"):
+        opt.solve(OptimisationSpec(product=(target,)))
