@@ -140,7 +140,7 @@ class CircuitSystem(CircuitChecks):
         # each other mill's lifted block: its own definitions, then its inlet stream
         a.others_g_z, a.others_g = [], []
         for m, t in zip(self.mill_units, a.others):
-            inlet = circuit.assembly.inlet(m.name, a.streams).vector()
+            inlet = m.inlet_vector(circuit.assembly.inlet(m.name, a.streams))
             a.others_g_z.append(ca.vertcat(t.g_z, inlet))
             a.others_g.append(ca.vertcat(t.g, a.closed(inlet)))
 

@@ -748,7 +748,7 @@ def _flowsheet(root: _Table, sieves: np.ndarray, source: str, discharge: dict,
     own = [n for n, u in graph.units.items() if u.kind == "gtmms_mill"
            and "config" not in u.parameters]
     for name, node in graph.units.items():
-        if "config" in node.parameters:
+        if "config" in node.parameters and node.parameters["grid_mapping"] == "none":
             _check_unit_grid(name, node.parameters["config"], sieves, own[0] if own else None)
             if components is not None:
                 _check_unit_components(name, node.parameters["config"], components)
@@ -765,12 +765,13 @@ def _check_unit_grid(unit: str, config: "MillConfig", sieves: np.ndarray, own) -
     theirs = config.sieves_mm
     if theirs.size == sieves.size and np.allclose(theirs, sieves, rtol=1e-9, atol=0.0):
         return
-    mill = f"mill {own!r}, " if own else ""
+    mill = f"mill {own!r}" if own else "this configuration's mill"
     raise ConfigError(f"flowsheet.units.{unit}.config",
-                      f"unit {unit!r}: its size classes ({_grid_text(theirs)}) are not those "
-                      f"of {mill}the circuit's [sizes] ({_grid_text(sieves)}): every mill of a "
-                      f"circuit uses the same size classes (give the same [sizes]; a mapping "
-                      f"between grids is not implemented)")
+                      f"unit {unit!r}: its size classes ({_grid_text(theirs)}) are not the "
+                      f"circuit's ({_grid_text(sieves)}, the [sizes] of {mill}): every mill of "
+                      f"a circuit uses the same size classes: give the same [sizes], or map the "
+                      f"unit's streams between the grids with grid_mapping = 'redistribute' on "
+                      f"flowsheet.units.{unit}")
 
 
 def _read_unit_mill(data: dict, source: str, key: str) -> "MillConfig":

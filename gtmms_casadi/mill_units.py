@@ -33,6 +33,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import InputError
+from .grid_mapping import redistribution_matrix
 from .gtmms_mill_model import GtmmsMillModel
 from .units import ball_mill_perfect_mixing as pm
 from .units.crusher import broadbent_callcott_matrix
@@ -54,8 +55,16 @@ class GtmmsMillUnit:
 
     kind = "gtmms_mill"
 
-    def __init__(self, name: str, model):
+    def __init__(self, name: str, model, sizes=None):
         self.name, self.model = name, model
+        #: the circuit's size classes; with a grid of its own the unit's streams are mapped
+        #: (eq (G1) of :mod:`gtmms_casadi.grid_mapping`): R_in to its grid, R_out back
+        self.sizes = model.sizes if sizes is None else sizes
+        self.mapped = self.sizes.n != model.sizes.n or not np.array_equal(
+            self.sizes.sieves, model.sizes.sieves)
+        if self.mapped:
+            self.r_in = redistribution_matrix(self.sizes.sieves, model.sizes.sieves)
+            self.r_out = redistribution_matrix(model.sizes.sieves, self.sizes.sieves)
         L = model.layout
         self.n_x, self.n_z = L.state.size, L.lifted.size
         self.n_inlet = L.C * L.n + 1
@@ -92,9 +101,25 @@ class GtmmsMillUnit:
         out = m.outputs(x=x, u=u, p=p)
         return SimpleNamespace(
             xdot=xdot, g_z=g_z, g=g[:n_int], internal=z[:n_int],
-            outlet=_stream(m, solids, water), outlet_closed=_stream(m, solids_c, water_c),
+            outlet=self._outlet(solids, water), outlet_closed=self._outlet(solids_c, water_c),
             power_kw=out["power_kw"], filling=out["filling"],
             holdup_t=ca.sum1(ca.sum2(out["holdup_t"])))
+
+    def _outlet(self, solids, water) -> Stream:
+        """The unit's discharge (C x n of its grid, t/h) as a stream of the circuit's grid."""
+        C = self.model.layout.C
+        rows = [solids[c, :].T for c in range(C)]
+        if self.mapped:
+            rows = [ca.mtimes(ca.DM(self.r_out), r) for r in rows]
+        return Stream(tuple(self.model.components), self.sizes, tuple(rows), water)
+
+    def inlet_vector(self, stream: Stream):
+        """The unit's inlet rows of z (C n of its grid, then the water) from the stream that
+        enters it (the circuit's grid)."""
+        if not self.mapped:
+            return stream.vector()
+        r = ca.DM(self.r_in)
+        return ca.vertcat(*[ca.mtimes(r, s) for s in stream.solids], stream.water)
 
     def xdot_x(self, x, z, speed, p):
         """d xdot / d x of the unit (its model's assembled Jacobian)."""
@@ -192,6 +217,10 @@ class PerfectMixingMillUnit:
     def xdot_x(self, x, z, speed, p):
         return ca.jacobian(self.terms(x, z, speed, p).xdot, x)
 
+    def inlet_vector(self, stream: Stream):
+        """The unit's inlet rows of z (the circuit's grid: C n solids, then the water)."""
+        return stream.vector()
+
     def initial_state(self) -> np.ndarray:
         return np.zeros(self.n_x)
 
@@ -219,12 +248,6 @@ class PerfectMixingMillUnit:
                 f"{self.components[c]}, size class {i + 1}")
 
 
-def _stream(model, solids, water) -> Stream:
-    C = model.layout.C
-    return Stream(tuple(model.components), model.sizes,
-                  tuple(solids[c, :].T for c in range(C)), water)
-
-
 def build_mill_units(assembly, sizes) -> list:
     """The circuit's mills other than the configuration's own, in declaration order."""
     out = []
@@ -235,5 +258,5 @@ def build_mill_units(assembly, sizes) -> list:
                                              assembly.densities, sizes))
         else:
             out.append(GtmmsMillUnit(name, GtmmsMillModel(node.parameters["config"],
-                                                          feed_lifted=True)))
+                                                          feed_lifted=True), sizes))
     return out

@@ -56,10 +56,18 @@ def parse_parameters(t, sizes, context=None) -> dict:
     errors name the file or the key path) and must not itself be a circuit.  Its [feed] is
     not used (the unit is fed by its streams); its components must be the circuit's (names,
     order and densities) and its size classes the circuit's (checked by the configuration
-    reader, naming the unit, the configuration's own mill and both grids)."""
+    reader, naming the unit, the configuration's own mill and both grids), unless
+    ``grid_mapping = "redistribute"``: its inlet and discharge are then mapped between the
+    grids by mass-conserving redistribution (:mod:`gtmms_casadi.grid_mapping`)."""
     from ..errors import ConfigError
 
     if not t.has("config"):
+        if t.has("grid_mapping"):
+            from ..errors import ConfigError
+
+            raise ConfigError(t.key("grid_mapping"), "applies to a mill with its own definition "
+                                                     "(config = ...); this configuration's own "
+                                                     "mill is on the circuit's [sizes]")
         return {}
     if context is None or context.read_mill is None:
         raise ConfigError(t.key("config"), "a mill unit's own definition is read with a circuit "
@@ -85,4 +93,5 @@ def parse_parameters(t, sizes, context=None) -> dict:
     if config.flowsheet is not None:
         raise ConfigError(key, f"the mill definition of unit {t.path.rsplit('.', 1)[-1]!r} is "
                                f"itself a circuit ([flowsheet]); a unit's mill is one mill")
-    return {"config": config}
+    mapping = t.string("grid_mapping", "none", choices={"none", "redistribute"})
+    return {"config": config, "grid_mapping": mapping}
