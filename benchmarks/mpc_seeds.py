@@ -52,6 +52,11 @@ VARIANTS = {
     # the nominal controller acting on the EKF's hardness estimate
     "nominal-ekf-hardness": {"robust_share_offsets": None, "robust_hardness_offsets": None,
                              "ekf_hardness_noise": 0.05},
+    # the scenario's controller with the EKF's P80 output bias (docs/mpc.md: tried on the
+    # hardness study, seeds 4 and 6)
+    "p80-bias": {"ekf_p80_bias_noise": 0.05},
+    # the scenario's controller with less hold-up process noise in the EKF
+    "ekf-state-0.02": {"ekf_state_noise": 0.02},
 }
 
 
