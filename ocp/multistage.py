@@ -402,8 +402,9 @@ class MultiStageMPC(SQPProblem):
         d = self.base.describe()
         over = ("the share and the hardness" if np.any(self.hardness_offsets != 0)
                 else "the share")
-        d.update({"transcription": f"multi-stage (scenario tree over {over}, robust horizon "
-                                   "one block) on " + d["transcription"],
+        what = (f"multi-stage (scenario tree over {over}, robust horizon one block)"
+                if self.S > 1 else "one scenario, on the hardness estimate")
+        d.update({"transcription": f"{what} on " + d["transcription"],
                   "scenarios": {"share_offsets": self.offsets.tolist(),
                                 "hardness_offsets": self.hardness_offsets.tolist(),
                                 "tree": self.tree, "weights": self.weights.tolist()},
