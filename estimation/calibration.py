@@ -409,14 +409,11 @@ class Calibration:
                              + ", ".join(model.parameters.names))
         for name in params:
             if name not in model.parameters:
-                from gtmms_casadi.sensitivity import primary_mill_hint
+                from gtmms_casadi.sensitivity import unit_parameter_hint
 
-                hint = primary_mill_hint(model, name)
-                if hint:
-                    raise InputError(f"--params: unknown model parameter {name!r}{hint}; "
-                                     f"the model's parameters are: "
-                                     f"{', '.join(model.parameters.names)}")
-            model.parameters.index(name)        # raises with the list of names
+                raise InputError(f"--params: unknown model parameter {name!r}"
+                                 f"{unit_parameter_hint(model, name)}; the model's parameters "
+                                 f"are: {', '.join(model.parameters.names)}")
         if len(set(params)) != len(params):
             raise InputError(f"parameters given twice: {params}")
         self.model = model

@@ -407,7 +407,7 @@ class SensitivityEngine:
                                      float(p[i]), vec))
             else:
                 raise InputError(f"unknown name {name!r} for a sensitivity"
-                                 f"{primary_mill_hint(m, name)}; " + self.valid_wrt())
+                                 f"{unit_parameter_hint(m, name)}; " + self.valid_wrt())
         return out
 
     def valid_wrt(self) -> str:
@@ -519,6 +519,26 @@ def primary_mill_hint(model, name: str) -> str:
     what = (f"its parameter is {rest!r}" if rest in model.parameters else
             "its parameters are the file's own key paths (e.g. breakage.efficiency)")
     return (f"; {parts[2]!r} is the circuit file's own mill (its top-level sections): {what}")
+
+
+def unit_parameter_hint(model, name: str) -> str:
+    """A hint for an unknown parameter name under ``flowsheet.units.<unit>.``: the primary
+    mill put under its unit (:func:`primary_mill_hint`), a unit the circuit does not have
+    (naming its units), or a key the unit has no parameter for (naming the unit's
+    parameters, e.g. ``rd_per_h.0`` to ``rd_per_h.3``).  Empty for any other name."""
+    hint = primary_mill_hint(model, name)
+    parts = name.split(".")
+    if hint or not (getattr(model, "is_circuit", False) and len(parts) >= 3
+                    and parts[:2] == ["flowsheet", "units"]):
+        return hint
+    unit = parts[2]
+    units = list(getattr(getattr(model.config, "flowsheet", None), "units", None) or {})
+    if unit not in units:
+        return f"; the circuit has no unit {unit!r} (its units: {', '.join(units)})"
+    own = [n for n in model.parameters.names if n.startswith(f"flowsheet.units.{unit}.")]
+    if not own:
+        return f"; unit {unit!r} has no model parameters"
+    return f"; unit {unit!r} has the parameters {', '.join(own)}"
 
 
 def _split(names) -> list[str]:
