@@ -202,7 +202,9 @@ class Reconciliation:
     (None: exact), adjustment, adjustment_sigmas = adjustment / sigma, normalised = the
     measurement-test statistic z (None when not redundant), redundant, flagged_95/99,
     eliminated (treated as a gross error in the final reconciliation)); ``unmeasured``: the
-    estimated flows and fractions that were not measured; ``chi_square``, ``dof``,
+    flows and fractions that were not measured (label, key, value, ``determined``: False
+    when the data leave it free along a line the balances allow, so that its value is one
+    solution, not an estimate); ``chi_square``, ``dof``,
     ``p_value``, ``chi_square_critical`` (95 % point); ``z_critical`` {level: Sidak point};
     ``gross_errors``: the serial elimination, one dict per measurement treated as a gross
     error (label, z, equivalent labels, estimated error and in sigmas, chi-square before
@@ -672,6 +674,7 @@ class Reconciler:
             Q = null_space(Au.T, rcond=1e-10).T if Au.size else np.eye(A.shape[0])
         else:
             Q = np.eye(A.shape[0])
+        self._unobservable = self._unobservable_of(Au, np.flatnonzero(unknown))
         B = Q @ Am * sig[measured]
         if B.size:
             U, S, Vt = np.linalg.svd(B, full_matrices=False)
@@ -721,6 +724,23 @@ class Reconciler:
             "n_redundant": n_red, "z_critical": {f"{k:g}": v for k, v in zc.items()},
             "flagged": flagged,
         }, z, red, e_all, order, equivalent, zc
+
+    @staticmethod
+    def _unobservable_of(Au: np.ndarray, unknown_index: np.ndarray) -> set:
+        """The unmeasured variables that the data do not determine: those a direction
+        ``du`` with ``A_u du = 0`` moves (a non-zero row of the null space of ``A_u``), so
+        that the balances hold along a line of values (Crowe et al. 1983's unobservable
+        variables; e.g. the split of an unsieved stream between two components when only
+        the blend was sized)."""
+        from scipy.linalg import null_space
+
+        if not Au.shape[1]:
+            return set()
+        N = null_space(Au, rcond=1e-10) if Au.shape[0] else np.eye(Au.shape[1])
+        if not N.shape[1]:
+            return set()
+        moved = np.linalg.norm(N, axis=1) > 1e-6
+        return {int(i) for i in unknown_index[moved]}
 
     def solve(self, eliminate: bool = True, max_eliminations: int = 5,
               values=None) -> Reconciliation:
@@ -780,7 +800,9 @@ class Reconciler:
                    for lv in LEVELS},
                 "eliminated": not on[k]})
         measured_keys = {m.key for m in self.meas}
-        unmeasured = [{"label": self.pb.var_label[i], "key": list(key), "value": float(x[i])}
+        unobservable = getattr(self, "_unobservable", set())
+        unmeasured = [{"label": self.pb.var_label[i], "key": list(key), "value": float(x[i]),
+                       "determined": i not in unobservable}
                       for key, i in self.pb.vars.items()
                       if key not in measured_keys and key[0] != "passing"]
         values = {key: float(x[i]) for key, i in self.pb.vars.items()}

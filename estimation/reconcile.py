@@ -362,9 +362,16 @@ def print_summary(result, survey: Survey, out=None, network=None):
           f"(95 % point {result.chi_square_critical:.4g}): "
           + ("passes" if result.passes_global_test else "still fails"))
     est = [u for u in result.unmeasured if u["key"][0] in ("fraction", "total", "water")]
-    if est:
+    known = [u for u in est if u.get("determined", True)]
+    free = [u for u in est if not u.get("determined", True)]
+    if known:
         p("  estimated, not measured: " + "; ".join(f"{u['label']} {u['value']:.4g}"
-                                                   for u in est))
+                                                   for u in known))
+    if free:
+        # the balances hold along a line of these values: a number printed would read as
+        # an estimate the data do not support
+        p("  not determined by the data (unmeasured, and the balances leave them free; "
+          "measure them to estimate them): " + "; ".join(u["label"] for u in free))
     for n in result.notes:
         p(f"  note: {n}")
 

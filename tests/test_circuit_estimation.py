@@ -183,6 +183,36 @@ def test_reconcile_finds_the_gross_error_planted_in_a_sabc_survey(sabc):
     assert r.passes_global_test
 
 
+def test_reconcile_does_not_print_an_unobservable_composition_as_an_estimate(sabc):
+    """Only the blend is sized in the SABC survey: the split of the underflow (and the SAG
+    discharge, pebbles, ...) between magnetite and silicate is free along a line the
+    balances allow.  Before, the summary printed it among the estimates ("underflow: mass
+    fraction of magnetite 0.4615", where the model's steady state has 0.85); the transfer
+    and overflow compositions are fixed by the component balances and stay estimates."""
+    import io
+
+    from estimation.reconcile import print_summary, reconcile_survey
+    from estimation.survey import read_survey
+
+    model, _, _ = sabc
+    survey = read_survey(SURVEYS / "sabc_gross_error.csv")
+    r = reconcile_survey(model, survey)
+    by_label = {u["label"]: u for u in r.unmeasured}
+    assert by_label["underflow: mass fraction of magnetite"]["determined"] is False
+    assert by_label["sag_discharge: mass fraction of silicate"]["determined"] is False
+    assert by_label["overflow: mass fraction of magnetite"]["determined"] is True
+    assert by_label["transfer: mass fraction of magnetite"]["value"] == pytest.approx(0.86)
+    assert by_label["underflow: solids (t/h)"]["determined"] is True
+    out = io.StringIO()
+    print_summary(r, survey, out=out, network=r.network)
+    text = out.getvalue()
+    estimated = next(line for line in text.splitlines() if "estimated, not measured" in line)
+    assert "underflow: mass fraction" not in estimated
+    assert "overflow: mass fraction of magnetite 0.86" in estimated
+    free = next(line for line in text.splitlines() if "not determined by the data" in line)
+    assert "underflow: mass fraction of magnetite" in free
+
+
 def test_the_primary_mill_under_its_unit_name_is_told_its_key_path(sabc):
     """``flowsheet.units.sag.breakage.efficiency`` (the file's own mill under its unit name)
     is refused with the name it has (``breakage.efficiency``), in --params, --sensitivity
