@@ -142,9 +142,14 @@ def cmd_steady(args) -> int:
     if args.json != "-":
         p = report["product"]["p80_mm"]
         print(f"{model.config.name}")
-        method = report["solver"].get("method", "")
-        start = "" if method in ("", "cold start", "warm start") else f"; {method}"
-        print(f"  steady state ({report['status']}, {ss.iterations} IPOPT iterations, "
+        solver = report["solver"]
+        method = solver.get("method", "")
+        # the usual paths go without saying; a fallback or a rescue is printed
+        usual = ("", "cold start", "warm start", "newton from the cold start",
+                 "newton from the warm start")
+        start = "" if method in usual else f"; {method}"
+        word = "Newton" if solver.get("name") == "newton" else "IPOPT"
+        print(f"  steady state ({report['status']}, {ss.iterations} {word} iterations, "
               f"{ss.wall_s:.2f} s{start})")
         print(f"  feed {ss.feed_rate_tph:.1f} t/h, net power {ss.power_kw:.0f} kW, "
               f"specific energy {report['specific_energy_kWh_per_t']:.2f} kWh/t, "

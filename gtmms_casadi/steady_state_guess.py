@@ -92,7 +92,7 @@ class SteadyStateGuess:
             key = f"unit:{unit.name}"
             block = z[L.lifted.slice(key)]
             inlet = block[unit.n_z - unit.n_inlet:]
-            solids = inlet[:-1].reshape(L.C, L.n)
+            solids = inlet[:-1].reshape(L.C, -1)   # a grid-mapped mill: its own classes
             p_u = m.unit_parameter_vector(j, p)
             speed = float(L.inputs.get(u, "unit_speed")[j])
             if hasattr(unit, "steady_guess"):

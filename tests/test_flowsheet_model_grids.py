@@ -90,3 +90,20 @@ def test_a_mill_on_its_own_grid_keeps_the_circuits_mass():
         (L.inputs.get(u, "blend")[:, None] * model.feed_retained).sum())
     product = float(model.evaluate_outputs(x, u, p)["product_tph"].sum())
     assert held == pytest.approx(fed - product, rel=1e-12)
+
+
+def test_a_circuit_with_a_mill_on_its_own_grid_solves_and_conserves_mass():
+    """The steady state of the AG + pebble mill circuit with the pebble mill on a coarser
+    grid (cold start included: the guess reads the mapped mill's inlet in its own classes)."""
+    from gtmms_casadi.steady_state import SteadyStateSolver
+
+    raw, unit = _circuit_on_two_grids("redistribute")
+    model = MillModel(parse_config(raw, str(CIRCUIT)))
+    ss = SteadyStateSolver(model).solve()
+    report = ss.report()
+    assert report["mass_balance_relative_error"] < 1e-9
+    # the product leaves at the fresh feed rate, and the mapped mill draws power
+    assert abs(sum(ss.product_tph(c).sum() for c in model.components)
+               - ss.feed_rate_tph) < 1e-6 * ss.feed_rate_tph
+    # the coarser grid moves the pebble mill's power (1534 kW on the shared grid)
+    assert 1000.0 < report["mills"][unit]["power_kW"] < report["mills"][unit]["installed_power_kW"]

@@ -42,8 +42,9 @@ from .keys import ScenarioMap
 
 #: Largest RMS distance (design unit coordinates) at which "auto" warm-starts.
 WARM_RADIUS = 0.12
-#: Models kept per worker process (one per structural group met; LKAB: ~100 MB each).
-CACHE_SIZE = 3
+#: Models kept per worker process (one per structural group met; LKAB: ~100 MB each): more
+#: than the bundled sweeps' groups (lkab_ore_variability has 4), so a worker builds each once.
+CACHE_SIZE = 6
 #: Row statuses.
 STATUSES = ("ok", "infeasible", "failed", "input_error", "error")
 
