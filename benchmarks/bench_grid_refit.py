@@ -15,7 +15,11 @@ predictions of consecutive grids differ, and how far each grid's differ from the
 grid's (``--reference``, default the finest): power, hold-up, the P80 of every component and
 the blend, and the largest change of product % passing at 0.1, 0.3, 1 and 3 mm over every
 component and the blend, against the bar of issue 24 item 4: 0.5 points of % passing, and
-0.5 % relative for P80, power and hold-up (``--bar-points``, ``--bar-relative``).
+0.5 % relative for P80, power and hold-up (``--bar-points``, ``--bar-relative``).  Two more
+columns, not part of the bar, tell the product's change from the read-out's: the finer grid's
+product read on the coarser grid's sieves, its largest change of % passing over all those
+sieves and the change of its P80 read there (every % passing and P80 is read linearly in log
+size between sieves, which on a coarser grid alone moves a P80).
 
 A grid of ``N`` classes is the config's sieve series refined to ``N`` classes between its top
 and bottom sizes (``bench_grid.with_grid``), or, with ``--grid-config N=FILE``, the grid of
@@ -60,6 +64,7 @@ from estimation.calibration import Calibration  # noqa: E402
 from estimation.survey import read_survey  # noqa: E402
 from gtmms_casadi.config import parse_config  # noqa: E402
 from gtmms_casadi.mill import MillModel  # noqa: E402
+from gtmms_casadi.sizes import passing_at, size_at_passing  # noqa: E402
 from gtmms_casadi.steady_state import SteadyStateSolver  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -109,7 +114,7 @@ def refit(data: dict, source: str, survey, params, start, write: str | None = No
 def predictions(model: MillModel, points=POINTS) -> list[dict]:
     """Steady state of ``model`` at each operating point (warm-started along the list):
     power (kW), hold-up (t), P80 (mm) of each component and the blend, and product % passing
-    at ``SIZES_MM`` (rows: components, then the blend)."""
+    at ``SIZES_MM`` and at every sieve (rows: components, then the blend)."""
     solver = SteadyStateSolver(model)
     names = [*model.components, None]
     rows = []
@@ -119,8 +124,32 @@ def predictions(model: MillModel, points=POINTS) -> list[dict]:
                              for x in SIZES_MM] for c in names])
         rows.append({"point": label, "power_kw": ss.power_kw, "holdup_t": ss.holdup_t(),
                      "p80_mm": np.array([ss.p80_mm(c) for c in names]), "passing": passing,
-                     "labels": [*model.components, "blend"]})
+                     "curves": np.array([ss.passing_percent(c) for c in names]),
+                     "sizes": model.sizes, "labels": [*model.components, "blend"]})
     return rows
+
+
+def on_coarser_sieves(ra: dict, rb: dict) -> dict:
+    """The finer grid's product read on the coarser grid's sieves (linear in log size, as
+    every % passing and P80 is read): the largest |change of % passing| over those sieves,
+    each component and the blend (where), and the relative change of each P80 read there
+    against the coarser grid's own, the largest.  What remains of the P80 change when both
+    are read on the same sieves is the product's, not the read-out's."""
+    coarse, fine = (ra, rb) if ra["sizes"].n <= rb["sizes"].n else (rb, ra)
+    sieves = coarse["sizes"].sieves
+    inside = (sieves >= fine["sizes"].sieves[-1]) & (sieves <= fine["sizes"].sieves[0])
+    d_max, where, p80 = -1.0, (0, 0.0), []
+    for j, curve in enumerate(fine["curves"]):
+        read = np.array([float(passing_at(fine["sizes"], curve, x)) for x in sieves[inside]])
+        d = np.abs(read - coarse["curves"][j][inside])
+        if d.max() > d_max:
+            d_max, where = float(d.max()), (j, float(sieves[inside][int(np.argmax(d))]))
+        full = coarse["curves"][j].copy()
+        full[inside] = read
+        p80.append(float(size_at_passing(coarse["sizes"], full / 100.0, 0.8)))
+    d_p80 = np.array(p80) / coarse["p80_mm"] - 1.0
+    pi = int(np.argmax(np.abs(d_p80)))
+    return {"points": d_max, "where": where, "p80": float(d_p80[pi]), "p80_at": pi}
 
 
 def changes(ra: dict, rb: dict) -> dict:
@@ -142,8 +171,9 @@ def compare(a: dict, b: dict, bar_points: float = 0.5, bar_relative: float = 0.0
     each component and the blend, of power and of hold-up."""
     print(f"\n{a['n']} -> {b['n']} classes (each refitted)")
     print("| operating point | power (kW) | hold-up (t) | blend P80 (mm) | largest P80 change "
-          "| largest abs. change of % passing (where) |")
-    print("|---|---|---|---|---|---|")
+          "| largest abs. change of % passing (where) | the same over all the coarser grid's "
+          "sieves | largest P80 change, both read on the coarser sieves |")
+    print("|---|---|---|---|---|---|---|---|")
     ok, worst = True, {"points": 0.0, "relative": 0.0}
     for ra, rb in zip(a["rows"], b["rows"]):
         c = changes(ra, rb)
@@ -157,12 +187,21 @@ def compare(a: dict, b: dict, bar_points: float = 0.5, bar_relative: float = 0.0
               f"({100 * c['holdup']:+.2f} %) | {ra['p80_mm'][-1]:.3f} -> "
               f"{rb['p80_mm'][-1]:.3f} | {100 * c['p80']:+.2f} % ({ra['labels'][c['p80_at']]}) | "
               f"{c['points']:.2f} points ({ra['labels'][ci]} at {SIZES_MM[si]:g} mm: "
-              f"{ra['passing'][ci, si]:.2f} -> {rb['passing'][ci, si]:.2f}) |")
+              f"{ra['passing'][ci, si]:.2f} -> {rb['passing'][ci, si]:.2f}) | "
+              + _read_out_cells(ra, rb))
     print(f"  largest: {worst['points']:.2f} points of % passing, "
           f"{100 * worst['relative']:.2f} % relative (P80, power, hold-up)")
     print(f"  {'within' if ok else 'NOT within'} the bar: {bar_points:g} points of % passing "
           f"and {100 * bar_relative:g} % relative")
     return ok
+
+
+def _read_out_cells(ra: dict, rb: dict) -> str:
+    """The two read-out columns of :func:`compare` (not part of the bar)."""
+    r = on_coarser_sieves(ra, rb)
+    j, x = r["where"]
+    return (f"{r['points']:.2f} points ({ra['labels'][j]} at {x:.3g} mm) | "
+            f"{100 * r['p80']:+.2f} % ({ra['labels'][r['p80_at']]}) |")
 
 
 def _pairs(text: str, what: str) -> dict[int, str]:
