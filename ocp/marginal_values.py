@@ -13,7 +13,9 @@ row, 1 for a filling, the configured value for a unit setting).  A P80 target T 
 constraint function, not its bound: dJ*/dT = sense J_ref lambda dg/dT, dg/dT the slope of the
 passing curve at T (envelope theorem).  Units of the marginal value: the objective's unit per
 kW of a mill's power limit, per percentage point of filling, per mm of P80 target, per % of
-blend, per % of critical speed, per mm of crusher setting or screen cut, per t/h of water.
+blend (one component's share up by a point, the others giving way in proportion to their
+shares: :func:`_share_multiplier`), per % of critical speed, per mm of crusher setting or
+screen cut, per t/h of water.
 
 Which mill is the bottleneck (:func:`ocp.optimisation_result.bottleneck`): of the mills with
 an active power or filling limit, the one whose limit is worth most per 1 % of the limit (|dJ*/db| b / 100: a kW and a point of
@@ -102,6 +104,23 @@ def _side(value, lo, hi, lam):
     return "lower bound", ">=", lo
 
 
+def _share_multiplier(shares, lams, c: int, at_bound: bool) -> float:
+    """The multiplier of share c's bound as a move of 1 (fraction) into share c taken from
+    the other shares in proportion to their shares: lambda_c - sum_j lambda_j b_j / (1 - b_c).
+
+    The shares sum to 1 (a row of its own), so the bound multipliers are determined only up
+    to a common shift (absorbed by the sum row's multiplier: with the whole blend fixed,
+    IPOPT's split is arbitrary and each lambda_c alone may even have the wrong sign); the
+    difference is invariant.  With the other shares free (their lambda 0) it is lambda_c.
+    A share not at a bound keeps its own (zero) multiplier."""
+    lam = float(lams[c])
+    rest = 1.0 - float(shares[c])
+    if not at_bound or len(shares) < 2 or rest <= 1e-12:
+        return lam
+    others = [j for j in range(len(shares)) if j != c]
+    return lam - sum(float(lams[j]) * float(shares[j]) for j in others) / rest
+
+
 def _bound_reports(opt, r, xo, lam_x, to_objective) -> list:
     """Feed, blend, speeds and unit settings at their bounds (IPOPT's lam_x)."""
     m, C, nw = opt.model, opt.C, opt._n_balance
@@ -115,12 +134,16 @@ def _bound_reports(opt, r, xo, lam_x, to_objective) -> list:
             "feed rate " + ("upper" if hi_side else "lower") + " bound", "feed",
             "<=" if hi_side else ">=", F, limit, "t/h", _at(F, limit), float(lamF),
             float(to_objective * lamF / opt.feed_ref), f"{unit} per t/h"))
+    shares = xo[nw + 1:nw + 1 + C]
+    lams = lam_x[nw + 1:nw + 1 + C]
     for c, name in enumerate(m.components):
-        b, lam = xo[nw + 1 + c], lam_x[nw + 1 + c]
+        b, lam = shares[c], lams[c]
         suffix, side, limit = _side(b, r.blend_lo[c], r.blend_hi[c], lam)
+        at = _at(b, limit)
         rows.append(ConstraintReport(
-            f"{name} share {suffix}", "blend", side, 100 * b, 100 * limit, "%", _at(b, limit),
-            float(lam), float(to_objective * lam / 100.0), f"{unit} per % of blend"))
+            f"{name} share {suffix}", "blend", side, 100 * b, 100 * limit, "%", at,
+            float(lam), float(to_objective * _share_multiplier(shares, lams, c, at) / 100.0),
+            f"{unit} per % of blend"))
     several = len(opt.mills) > 1
     speeds = [(nw + 1 + C, r.speed_lo, r.speed_hi, opt.mills[0].name)]
     speeds += [(nw + 2 + C + j, r.unit_speed_lo[j], r.unit_speed_hi[j], mill.name)

@@ -223,3 +223,25 @@ def test_a_product_size_outside_the_grid_names_the_option(opt, target, option):
     with pytest.raises(InputError, match=rf"\({option}\): size .* outside the sieve range "
                                          r"\[0\.04488, 130\] mm"):
         opt.solve(OptimisationSpec(product=(target,)))
+
+
+def test_a_fixed_blends_marginal_matches_a_re_solve(opt, base):
+    """The blend fixed (the default): a point more magnetite, a point less silicate.  The
+    shares' bound multipliers are determined only up to a common shift (the shares sum to
+    1); reported alone they said -4.1 t/h per % magnetite where the re-solves give about
+    +9 t/h (silicate is the competent ore).  Now each share's marginal takes the point
+    from the others."""
+    b0 = base.blend["magnetite"]
+    c_mag = base.constraint("blend", "magnetite share fixed")
+    c_sil = base.constraint("blend", "silicate share fixed")
+    h = 0.005
+
+    def at(bm):
+        spec = base.spec.with_(blend_bounds={"magnetite": (bm, bm),
+                                             "silicate": (1.0 - bm, 1.0 - bm)})
+        return opt.solve(spec, start=base).feed_rate_tph
+
+    fd = (at(b0 + h) - at(b0 - h)) / (2 * 100 * h)      # t/h per % magnetite
+    assert fd > 0
+    assert c_mag.marginal == pytest.approx(fd, rel=0.05)
+    assert c_sil.marginal == pytest.approx(-fd, rel=0.05)
