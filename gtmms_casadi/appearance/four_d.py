@@ -60,6 +60,11 @@ exponent of m is capped at 30 (m <= 1e13) for the same reason: near the edge of 
 (denominator -> 0+) m would overflow to inf and give 0 * inf = NaN at x = P80; with m that
 large B is already a step at P80 (it differs from the uncapped B only for x within about
 1e-12 of P80), so the cap changes nothing elsewhere.
+
+In the symbolic model's graph (issue 24) (x/P80)^m is built along each run of sizes in
+geometric progression as exp(z_a) q^k, q = exp(m dln x) (one exp per run, not per size), with
+z_a capped at 600 in place of the cap at 7: the same values (exp(ln(0.2) w) is 0 for any
+w > e^6.2) and finite derivatives at any m (:func:`_geometric_powers`).
 """
 
 from __future__ import annotations
@@ -67,6 +72,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+import casadi as ca
 import numpy as np
 
 from .. import validation as check
@@ -354,12 +360,77 @@ class FourDAppearance(CumulativeAppearance):
             )
 
     def _coarser_below_parent(self, x_mm, parent_mm, energy_kwh_t):
-        """1 - B = exp(ln(0.2) (x/P80)^m), eq 30."""
+        """1 - B = exp(ln(0.2) (x/P80)^m), eq 30 (fraction; x_mm in mm, numbers).
+
+        Symbolic m or P80 (the model's graph): along a run of sizes in geometric progression
+        (the pivots and sieves of a sqrt-2 series) (x/P80)^m = exp(z_a) q^k, q = exp(m dln x),
+        one exp per run instead of one per size (:func:`_geometric_powers`), and no cap at
+        Z_CAP: the powers stay <= e^600 (finite, with their derivatives) and
+        exp(ln(0.2) w) is exactly 0 for every w > e^6.2 as for the capped e^Z_CAP.
+        """
         # per-parent sub-expressions, shared by every progeny size of this parent
         log_p80, m = self._log_p80_and_m(parent_mm, energy_kwh_t)
         log_x = np.log(np.asarray(x_mm, dtype=float))
-        z = fmin(m * (log_x - log_p80), Z_CAP)
-        return exp(LN_0_2 * exp(z))
+        if not is_casadi(log_p80, m):
+            z = fmin(m * (log_x - log_p80), Z_CAP)
+            return exp(LN_0_2 * exp(z))
+        return exp(LN_0_2 * _geometric_powers(log_x, log_p80, m))
 
     def _passing_below_parent(self, x_mm, parent_mm, energy_kwh_t):
         return 1.0 - self._coarser_below_parent(x_mm, parent_mm, energy_kwh_t)
+
+
+#: Cap of the exponent of the first size of a geometric run (:func:`_geometric_powers`):
+#: e^600 = 4e260 stays finite with its derivatives (headroom 1e48 below the overflow).
+RUN_ANCHOR_CAP = 600.0
+#: A size is on a geometric run if its ln x is within this (ln units) of the run's first
+#: ln x plus k steps: m times it bounds the change in z (1e-14 at m = 1).
+RUN_STEP_TOL = 1e-14
+
+
+def _geometric_runs(log_x: np.ndarray):
+    """Split the indices of ``log_x`` (numbers) into runs [a, b) of equal decreasing steps.
+
+    A run of length 1 is a single size.  Only decreasing steps are joined, so the powers
+    q^k = exp(m dln x)^k of a run are <= 1 and never overflow.
+    """
+    runs, a, n = [], 0, log_x.size
+    while a < n:
+        b = a + 1
+        step = log_x[b] - log_x[a] if b < n else 0.0
+        # a run needs three sizes: a pair alone costs as many exps either way, and the
+        # parent's own point (just below the parent) then joins no run it is not part of
+        if step < 0.0 and b + 1 < n and abs(log_x[b + 1] - log_x[a] - 2 * step) <= RUN_STEP_TOL:
+            b += 1
+            while b < n and abs(log_x[b] - (log_x[a] + (b - a) * step)) <= RUN_STEP_TOL:
+                b += 1
+        runs.append((a, b))
+        a = b
+    return runs
+
+
+def _geometric_powers(log_x: np.ndarray, log_p80, m):
+    """exp(m (ln x - ln P80)) at each size (a CasADi column; eq 30's (x/P80)^m).
+
+    Along a run of equal steps h < 0 in ln x (:func:`_geometric_runs`) the powers are
+    exp(z_a) q^k, q = exp(m h) <= 1, z_a the run's first (largest) exponent.  Overflow guard:
+    z_a is capped at :data:`RUN_ANCHOR_CAP` (its exp and derivatives stay finite at any m
+    <= e^30).  1 - B = exp(ln(0.2) w) is exactly 0 for w > e^6.2, so the anchor cap changes
+    a value only if z_a > 600 and a later size of the run has z below 6.2, i.e.
+    m |ln x_a - ln x_k| > 593 (a run spanning e^6 = 400x in size needs m > 100, where
+    eq 30 is a step at P80 on the grid's scale).  Sizes off any run get their own exp.
+    """
+    items, ratios = [], {}       # q by step: runs of the same step (pivots, sieves) share it
+    for a, b in _geometric_runs(log_x):
+        e = exp(fmin(m * (float(log_x[a]) - log_p80), RUN_ANCHOR_CAP))
+        items.append(e)
+        if b - a > 1:
+            step = float(log_x[a + 1] - log_x[a])
+            known = [h for h in ratios if abs(h - step) <= RUN_STEP_TOL / len(log_x)]
+            if not known:
+                ratios[step] = exp(m * step)
+            q = ratios[known[0] if known else step]
+            for _ in range(a + 1, b):
+                e = e * q
+                items.append(e)
+    return ca.vertcat(*items)
