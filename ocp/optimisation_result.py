@@ -127,9 +127,7 @@ class OptimisationResult:
                  f"  net power {ss.power_kw:.0f} kW, specific energy "
                  f"{float(ss.outputs['specific_energy_kwh_t']):.2f} kWh/t, filling "
                  f"{ss.filling:.3f}, hold-up {ss.holdup_t():.1f} t",
-                 "  product P80: " + ", ".join(
-                     [f"{c} {ss.p80_mm(c):.3g} mm" for c in ss.components]
-                     + [f"blend {ss.p80_mm():.3g} mm"]),
+                 _p80_line(ss),
                  *self._mill_lines(),
                  *self._circuit_lines(),
                  "  constraints (marginal value of the limit):"]
@@ -302,3 +300,18 @@ def bottleneck(constraints) -> dict | None:
                     "limit_value": c.limit, "marginal": c.marginal,
                     "marginal_unit": c.marginal_unit, "per_percent_of_limit": per_percent}
     return best
+
+
+def _p80_line(ss) -> str:
+    """The product P80s (mm); a P80 at the finest sieve is said to be a bound (more than
+    80 % passes that sieve: the interpolation stops there), with the product limit that
+    does mean something there (a passing at that size)."""
+    finest = float(ss.model.sizes.sieves[-1])
+    values = [(c, ss.p80_mm(c)) for c in ss.components] + [("blend", ss.p80_mm())]
+    line = "  product P80: " + ", ".join(f"{c} {v:.3g} mm" for c, v in values)
+    floor = [c for c, v in values if v <= finest * (1.0 + 1e-6)]
+    if floor:
+        line += (f" ({', '.join(floor)}: at the finest sieve {finest:.3g} mm, more than 80 % "
+                 f"passes it, so the figure is a bound; a product limit there is a passing, "
+                 f"--passing {finest:.3g}=PCT)")
+    return line

@@ -48,3 +48,25 @@ def test_sensitivity_names_the_units_parameters(model):
                                          r"\.9' for a sensitivity; unit 'ball_mill' has the "
                                          r"parameters"):
         engine(model).check_names(wrt=["flowsheet.units.ball_mill.rd_per_h.9"])
+
+
+def test_optimise_summary_says_a_p80_at_the_finest_sieve_is_a_bound():
+    """The SABC optimum's product P80 printed 0.0449 mm (the finest sieve) as if it were a
+    size; more than 80 % passes that sieve, so it is a bound."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from ocp.optimisation_result import _p80_line
+
+    sieves = np.array([1.0, 0.5, 0.0448799])
+    p80 = {"magnetite": 0.0448799, "silicate": 0.0686, None: 0.0448799}
+    ss = SimpleNamespace(model=SimpleNamespace(sizes=SimpleNamespace(sieves=sieves)),
+                         components=["magnetite", "silicate"],
+                         p80_mm=lambda c=None: p80[c])
+    line = _p80_line(ss)
+    assert line.startswith("  product P80: magnetite 0.0449 mm, silicate 0.0686 mm, "
+                           "blend 0.0449 mm (magnetite, blend: at the finest sieve 0.0449 mm")
+    assert "--passing 0.0449=PCT" in line
+    p80.update({"magnetite": 0.05, None: 0.06})
+    assert "finest sieve" not in _p80_line(ss)
