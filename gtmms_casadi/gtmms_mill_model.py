@@ -42,6 +42,8 @@ Units: mass t, flow t/h, power kW, sizes mm, volumes m3.
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import casadi as ca
 import numpy as np
 
@@ -86,6 +88,7 @@ class GtmmsMillModel(MillEquations, MillBalance, MillParameters, MillFunctions, 
         self.segment_volume_m3 = geom.volume_m3 / config.segments
         self.power_model = config.power.power_model
         self._segment_records = []
+        self._theta = []          # (symbol, expression) of the balance's rate scalars
         self._build()
 
     # ------------------------------------------------------------------ configuration
@@ -112,6 +115,7 @@ class GtmmsMillModel(MillEquations, MillBalance, MillParameters, MillFunctions, 
         e_dem, weights = self._energy_curves(par)
         agg = self._lifted_aggregates(par, x, z, u, weights)
         bal = self._balance(par, x, z, u, e_dem, weights, agg)
+        self._theta_balance = self._substitute_rate_scalars(bal)
         alg = z - agg.g_z
 
         def sub(expr):
@@ -129,6 +133,18 @@ class GtmmsMillModel(MillEquations, MillBalance, MillParameters, MillFunctions, 
         self._balance_terms = bal
         self._dae_jacobian = None
         self._state_jacobian = None
+
+    def _substitute_rate_scalars(self, bal) -> SimpleNamespace:
+        """Put the rate scalars' expressions (:meth:`MillBalance._rate_scalars`) into the
+        balance ``bal`` (in place, in one substitution so shared sub-expressions stay shared)
+        and return the balance on the symbols (sym, expr, xdot, s, b) for the Jacobian."""
+        sym = ca.vertcat(*[s for s, _ in self._theta])
+        expr = ca.vertcat(*[e for _, e in self._theta])
+        form = SimpleNamespace(sym=sym, expr=expr, xdot=bal.xdot, s=list(bal.s), b=list(bal.b))
+        nb = len(bal.s)
+        out = ca.substitute([bal.xdot, *bal.s, *bal.b], [sym], [expr])
+        bal.xdot, bal.s, bal.b = out[0], out[1:1 + nb], out[1 + nb:]
+        return form
 
     # ------------------------------------------------------------------ helpers
     def size_at_passing(self, passing, fraction: float):

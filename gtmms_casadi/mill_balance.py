@@ -49,11 +49,13 @@ class MillBalance:
         k_segment = (K - 1) * par.k_t
         for k in range(K):
             S, A, segment_power = self._segment_energy_split(agg, k, np.array(stiffness))
+            adjust, power = self._rate_scalars(k, S, A, segment_power)
             hold_factor = transport_model.hold_up_factor(
                 agg.zs_mass[k], cfg.transport["reference_holdup_t"] / (K - 1),
                 par.alpha, checked=False) if k < K - 1 else None
             for ci, c in enumerate(self.components):
-                s, b = self._breakage_terms(par, agg, ci, k, S, A, segment_power, e_dem, weights)
+                s, b = self._breakage_terms(par, agg, ci, k, adjust[ci], power[ci], e_dem,
+                                            weights)
                 t = self._passage_rate(agg, k, internal[ci] * (k_segment * hold_factor)
                                        if k < K - 1 else None)
                 if k == 0 and self.feed_lifted:
@@ -101,13 +103,28 @@ class MillBalance:
         self._segment_records.append((phi, S, A))
         return S, A, agg.zs_pd * v_seg
 
-    def _breakage_terms(self, par, agg, ci, k, S, A, segment_power, e_dem, weights):
-        """Specific breakage rate s (1/h) and breakage matrix b of component ci in segment k."""
+    def _rate_scalars(self, k, S, A, segment_power):
+        """Symbols for the adjustment factors A_c and powers S_c P_k (kW) of segment k's
+        components, the only way the breakage terms s and b see the energy split, volumes and
+        power density (lifted z).  The balance is built on them, so d xdot / dz is the chain
+        rule (d xdot / d theta)(d theta / dz) (:attr:`MillFunctions.dae_jacobian`): the n x n
+        breakage matrices are differentiated once (every A at once, one block each) instead
+        of once per colour of z.  :meth:`GtmmsMillModel._build` substitutes them back."""
+        C = self.layout.C
+        adjust = ca.SX.sym(f"adjust_{k}", C)
+        power = ca.SX.sym(f"power_{k}", C)
+        self._theta.append((adjust, ca.vertcat(*[A[ci] for ci in range(C)])))
+        self._theta.append((power, ca.vertcat(*[S[ci] * segment_power for ci in range(C)])))
+        return adjust, power
+
+    def _breakage_terms(self, par, agg, ci, k, adjust, power, e_dem, weights):
+        """Specific breakage rate s (1/h) and breakage matrix b of component ci in segment k,
+        given its adjustment factor A_c (-) and power S_c P_k (kW)."""
         br, sizes = self.config.breakage, self.sizes
-        energy = A[ci] * e_dem
+        energy = adjust * e_dem
         if br["rate"] == "energy":
             s = energy_based_specific_rate(
-                S[ci] * segment_power, agg.hold[ci][k], weights[ci], energy,
+                power, agg.hold[ci][k], weights[ci], energy,
                 efficiency=par.efficiency, breaks=sizes.breaking,
                 absorption_denominator=agg.zs_abs[ci, k], checked=False)
         elif br["rate"] == "austin":

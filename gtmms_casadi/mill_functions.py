@@ -7,6 +7,8 @@ symbols).
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import casadi as ca
 
 
@@ -102,15 +104,23 @@ class MillFunctions:
         terms, -diag(t + s) + b diag(s) on the diagonal blocks and diag(t) of the upstream
         segment below them, instead of by automatic differentiation: AD of the n x n breakage
         blocks needs n sweeps over the whole graph (23 s at 96 classes for LKAB), this needs
-        none.  The z, u, p dependence is few columns and goes through AD.
+        none.  d xdot / dz is the chain rule through the rate scalars theta (adjustment factor
+        and power of each component and segment, :meth:`MillBalance._rate_scalars`):
+        d xdot/dz = (partial xdot/partial z) + (partial xdot/partial theta)(d theta/dz), where
+        s and b see z through theta only, so their AD takes one sweep for all blocks at once
+        instead of one per colour of z.
         """
         if self._dae_jacobian is None:
-            sym = self._sym
+            sym, form = self._sym, self._theta_balance
             x, z, u, p = sym["x"], sym["z"], sym["u"], sym["p"]
+            nz = z.numel()
+            jac = ca.jacobian(form.xdot, ca.vertcat(z, form.sym))
+            xdot_z = jac[:, :nz] + ca.mtimes(jac[:, nz:], ca.jacobian(form.expr, z))
+            xdot_x = self._assembled_xdot_x(self._balance_terms.t, form.s, form.b)
+            xdot_x, xdot_z = ca.substitute([xdot_x, xdot_z], [form.sym], [form.expr])
             self._dae_jacobian = ca.Function(
                 "dae_jacobian", [x, z, u, p],
-                [self._assembled_xdot_x(), ca.jacobian(sym["xdot"], z),
-                 ca.jacobian(sym["alg"], x), ca.jacobian(sym["alg"], z)],
+                [xdot_x, xdot_z, ca.jacobian(sym["alg"], x), ca.jacobian(sym["alg"], z)],
                 ["x", "z", "u", "p"], ["xdot_x", "xdot_z", "alg_x", "alg_z"])
         return self._dae_jacobian
 
@@ -125,9 +135,12 @@ class MillFunctions:
                 [self._assembled_xdot_x()], ["x", "z", "u", "p"], ["xdot_x"])
         return self._state_jacobian
 
-    def _assembled_xdot_x(self):
-        """d xdot / dx from the rate terms (see :attr:`dae_jacobian`)."""
+    def _assembled_xdot_x(self, t=None, s=None, b=None):
+        """d xdot / dx from the rate terms (see :attr:`dae_jacobian`): the balance's, or the
+        given lists t, s, b (per segment, then component)."""
         L, bal = self.layout, self._balance_terms
+        bal = SimpleNamespace(t=bal.t if t is None else t, s=bal.s if s is None else s,
+                              b=bal.b if b is None else b, tw=bal.tw)
         C, K = L.C, L.K
         nb = C * K
         blocks = [[None] * (nb + 1) for _ in range(nb + 1)]

@@ -112,3 +112,39 @@ def test_extreme_m_stays_finite_and_equal(energy):
     b, jac = (v.full() for v in f(e))
     assert np.all(np.isfinite(b)) and np.all(np.isfinite(jac))
     np.testing.assert_allclose(b, app.matrix(sizes, e, rule="pivot"), rtol=1e-12, atol=1e-15)
+
+
+def _ad_jacobian(model):
+    """The dae_jacobian as before issue 24: d xdot / dz by AD over the whole graph."""
+    sym = model._sym
+    x, z, u, p = sym["x"], sym["z"], sym["u"], sym["p"]
+    return ca.Function("ad", [x, z, u, p],
+                       [model.system._assembled_xdot_x(), ca.jacobian(sym["xdot"], z),
+                        ca.jacobian(sym["alg"], x), ca.jacobian(sym["alg"], z)])
+
+
+@pytest.mark.parametrize("path, ratio", [("examples/lkab_ka2_fitted.toml", 0.75),
+                                         ("examples/lkab_ka2_blend.toml", 0.95)])
+def test_chain_rule_jacobian_equals_ad(path, ratio, lkab):
+    """dae_jacobian's d xdot / dz by the chain rule through the rate scalars equals AD's to
+    1e-12 of each row's largest entry (entries that are sums of cancelling terms differ in
+    their last digits either way), with the same sparsity, at perturbed steady states; and
+    its graph is smaller (LKAB fitted: by a quarter at least; before: the same graph)."""
+    from gtmms_casadi.steady_state import SteadyStateSolver
+    model = lkab if path.endswith("fitted.toml") else MillModel(load_config(path))
+    ad, chain = _ad_jacobian(model), model.dae_jacobian
+    assert chain.n_instructions() < ratio * ad.n_instructions()
+    for k in range(4):
+        assert chain.sparsity_out(k) == ad.sparsity_out(k)
+    x0 = np.asarray(SteadyStateSolver(model).solve().x, dtype=float)
+    u, p = model.inputs(), model.parameter_values()
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        x = x0 * np.exp(rng.normal(0.0, 0.3, x0.size))
+        z = np.asarray(model.aggregates(x, u, p).full()).ravel()
+        z = z * np.exp(rng.normal(0.0, 0.05, z.size))
+        for a, b in zip(ad(x, z, u, p), chain(x, z, u, p)):
+            a, b = a.full(), b.full()
+            assert np.all(np.isfinite(b))
+            row = np.abs(a).max(axis=1, keepdims=True)
+            assert np.all(np.abs(b - a) <= 1e-12 * row)
