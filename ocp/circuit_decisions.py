@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from gtmms_casadi.config import check_speed_fraction
 from gtmms_casadi.errors import InputError
 from gtmms_casadi.steady_state import DOMAIN_MARGIN, MAX_FILLING
 
@@ -169,6 +170,30 @@ def unit_filling_cap(unit, speed_lo: float, speed_hi: float) -> float:
     speeds = np.linspace(speed_lo, speed_hi, 9 if speed_hi > speed_lo else 1)
     return float(min(min(MAX_FILLING, DOMAIN_MARGIN * unit.filling_limit(float(v)))
                      for v in speeds))
+
+
+#: The speed range (fraction of critical, open) a ``ball_mill_perfect_mixing`` unit
+#: accepts (``gtmms_casadi/units/ball_mill_perfect_mixing.py``, ``parse_parameters``: its
+#: ``speed_fraction`` in (0.4, 0.9)); an optimiser's bounds on it are held to the same range
+#: (not to Morrell's [0.56, 0.96] of a GTMMS mill's charge shape).
+PERFECT_MIXING_SPEED_RANGE = (0.4, 0.9)
+
+
+def check_unit_speed_bounds(unit, lo: float, hi: float) -> None:
+    """A mill unit's speed bounds (--speed-bounds MILL=LO:HI) inside the speeds its power
+    model is defined for: a GTMMS mill's power model's domain, a perfect-mixing ball mill's
+    configured range; InputError naming the option, the mill, the range and the value."""
+    key = f"speed bounds of mill {unit.name} (--speed-bounds)"
+    if unit.kind == "gtmms_mill":
+        for v in (lo, hi):
+            check_speed_fraction(v, unit.model.config.power.model, key=key)
+        return
+    a, b = PERFECT_MIXING_SPEED_RANGE
+    for v in (lo, hi):
+        if not (a < v < b):
+            raise InputError(f"{key}: {v:g} is outside ({a:g}, {b:g}), the speeds (fraction "
+                             f"of critical) of the {unit.kind} unit's power model (the range "
+                             f"of flowsheet.units.{unit.name}.speed_fraction)")
 
 
 def named_unit(mapping: dict, choices: list[str], what: str, option: str) -> dict:

@@ -18,6 +18,7 @@ from gtmms_casadi.errors import InputError
 from .circuit_decisions import (
     DECISION_OPTIONS,
     check_cut_range,
+    check_unit_speed_bounds,
     named_unit,
     unit_filling_cap,
 )
@@ -151,11 +152,7 @@ class SpecResolution:
         for j, unit in enumerate(m.mill_units):
             if unit.name in unit_speeds:
                 lo, hi = unit_speeds[unit.name]
-                model_kind = unit.model.config.power.model if unit.kind == "gtmms_mill" \
-                    else "morrell"
-                for v in (lo, hi):
-                    check_speed_fraction(v, model_kind,
-                                         key=f"speed bounds of mill {unit.name} (--speed-bounds)")
+                check_unit_speed_bounds(unit, lo, hi)
                 r.unit_speed_lo[j], r.unit_speed_hi[j] = lo, hi
         self._resolve_settings(spec, r)
         mills = [row.name for row in self.mills]

@@ -161,6 +161,10 @@ def test_product_size_marginal_matches_a_re_solve(opt, base):
     ({"crusher_setting_bounds": {None: (6.0, 60.0)}}, r"K2 = 4 K1"),
     ({"screen_cut_bounds": {"grate": (8.0, 20.0)}}, r"--screen-cut: unknown screen 'grate'"),
     ({"mill_speed_bounds": {"ball_mill": (0.2, 0.8)}}, r"speed bounds of mill ball_mill"),
+    # the perfect-mixing ball mill's own range (0.4, 0.9), not Morrell's [0.56, 0.96]: 0.95
+    # passed before, though the unit's config refuses it
+    ({"mill_speed_bounds": {"ball_mill": (0.8, 0.95)}},
+     r"speed bounds of mill ball_mill \(--speed-bounds\): 0\.95 is outside \(0\.4, 0\.9\)"),
     ({"mill_filling_max": {"ball_mill": 0.3}}, r"ball filling, a constant"),
     ({"mill_power_max_kw": {"rod_mill": 100.0}}, r"--power-max: unknown mill 'rod_mill'"),
 ])
