@@ -374,7 +374,7 @@ class FourDAppearance(CumulativeAppearance):
         if not is_casadi(log_p80, m):
             z = fmin(m * (log_x - log_p80), Z_CAP)
             return exp(LN_0_2 * exp(z))
-        return exp(LN_0_2 * _geometric_powers(log_x, log_p80, m))
+        return exp(_geometric_powers(log_x, log_p80, m, scale=LN_0_2))
 
     def _passing_below_parent(self, x_mm, parent_mm, energy_kwh_t):
         return 1.0 - self._coarser_below_parent(x_mm, parent_mm, energy_kwh_t)
@@ -409,8 +409,9 @@ def _geometric_runs(log_x: np.ndarray):
     return runs
 
 
-def _geometric_powers(log_x: np.ndarray, log_p80, m):
-    """exp(m (ln x - ln P80)) at each size (a CasADi column; eq 30's (x/P80)^m).
+def _geometric_powers(log_x: np.ndarray, log_p80, m, scale: float = 1.0):
+    """scale exp(m (ln x - ln P80)) at each size (a CasADi column; eq 30's (x/P80)^m times
+    ``scale``, ln 0.2 for eq 30: the product is taken once per run, not once per size).
 
     Along a run of equal steps h < 0 in ln x (:func:`_geometric_runs`) the powers are
     exp(z_a) q^k, q = exp(m h) <= 1, z_a the run's first (largest) exponent.  Overflow guard:
@@ -422,7 +423,7 @@ def _geometric_powers(log_x: np.ndarray, log_p80, m):
     """
     items, ratios = [], {}       # q by step: runs of the same step (pivots, sieves) share it
     for a, b in _geometric_runs(log_x):
-        e = exp(fmin(m * (float(log_x[a]) - log_p80), RUN_ANCHOR_CAP))
+        e = scale * exp(fmin(m * (float(log_x[a]) - log_p80), RUN_ANCHOR_CAP))
         items.append(e)
         if b - a > 1:
             step = float(log_x[a + 1] - log_x[a])
