@@ -83,9 +83,31 @@ class InfeasibilityDiagnosis:
         names, best = self._unmet(spec, r, slack, g_spec, p80)
         F = dec[self._n_balance] * self.feed_ref
         where = ", ".join(f"{k}: {v}" for k, v in best.items())
+        hints = "".join(f"; {h}" for h in self._fixed_speed_hints(r, slack))
         raise InfeasibleSpec(
             f"infeasible specification: cannot meet {' and '.join(names)} within the bounds "
-            f"(least violation reached: {where}, at feed {F:.4g} t/h)", status, names, best)
+            f"(least violation reached: {where}, at feed {F:.4g} t/h){hints}", status, names,
+            best)
+
+    def _fixed_speed_hints(self, r, slack) -> list[str]:
+        """For each mill whose power limit is unmet while its speed is fixed: the option that
+        frees it (a mill's draw falls with its speed; a perfect-mixing ball mill's draw is
+        that of its ball charge and hardly moves with the feed, so only its speed lowers
+        it)."""
+        out = []
+        for j, row in enumerate(self.mills):
+            if slack[PRODUCT_ROWS + j] <= SLACK_TOL:
+                continue
+            if j == 0:
+                lo, hi, option = r.speed_lo, r.speed_hi, "--speed-bounds LO:HI"
+            else:
+                k = row.unit_index
+                lo, hi = r.unit_speed_lo[k], r.unit_speed_hi[k]
+                option = f"--speed-bounds {row.name}=LO:HI"
+            if lo == hi:
+                out.append(f"the speed of {row.name} is fixed at {100 * lo:.1f} % of critical "
+                           f"({option} lets the optimiser lower its draw)")
+        return out
 
     def _unmet(self, spec, r, slack, g_spec, p80):
         """The specifications whose slack stays positive, with the best value reached."""

@@ -249,3 +249,15 @@ def test_a_fixed_blends_marginal_matches_a_re_solve(opt, base):
     assert fd > 0
     assert c_mag.marginal == pytest.approx(fd, rel=0.05)
     assert c_sil.marginal == pytest.approx(-fd, rel=0.05)
+
+
+def test_an_unmeetable_ball_mill_power_limit_names_its_fixed_speed(opt, base):
+    """The perfect-mixing ball mill draws the power of its ball charge (3471 kW even at
+    50 t/h): a 3000 kW limit at its fixed speed cannot be met by any feed.  The message
+    said so without the way out (its speed)."""
+    from ocp import InfeasibleSpec
+
+    with pytest.raises(InfeasibleSpec, match=r"net power of ball_mill <= 3000 kW.*the speed "
+                                             r"of ball_mill is fixed at 75\.0 % of critical "
+                                             r"\(--speed-bounds ball_mill=LO:HI"):
+        opt.solve(OptimisationSpec(mill_power_max_kw={"ball_mill": 3000.0}), start=base)
