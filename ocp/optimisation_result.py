@@ -104,6 +104,7 @@ class OptimisationResult:
             "active_constraints": [c.name for c in self.active],
             "constraints": [c.as_dict() for c in self.constraints],
             "mills": self._mills_report(),
+            **self._circuit_totals(),
             "settings": {k: dict(v) for k, v in self.settings.items()},
             "bottleneck": self.bottleneck,
             # what binds besides the fixed decisions (the bottleneck's context, or what sets
@@ -124,7 +125,7 @@ class OptimisationResult:
                  + f", speed {100 * self.speed_fraction:.1f} % of critical, "
                  f"water {self.water_tph:.1f} t/h",
                  *self._blend_bounds_lines(),
-                 f"  net power {ss.power_kw:.0f} kW, specific energy "
+                 f"  {self._primary_prefix()}net power {ss.power_kw:.0f} kW, specific energy "
                  f"{float(ss.outputs['specific_energy_kwh_t']):.2f} kWh/t, filling "
                  f"{ss.filling:.3f}, hold-up {ss.holdup_t():.1f} t",
                  _p80_line(ss),
@@ -153,12 +154,33 @@ class OptimisationResult:
                          "filling_limit": filling.limit if filling else None}
         return out
 
+    def _circuit_totals(self) -> dict:
+        """A circuit with several mills: every mill's net power (kW) and their sum over the
+        fresh feed (kWh/t), as `gtmms steady --json` writes them; empty otherwise."""
+        if len(self.mill_speeds) < 2:
+            return {}
+        total = float(sum(r["power_kW"] for r in self._mills_report().values()))
+        return {"circuit_power_kW": total,
+                "circuit_specific_energy_kWh_per_t": total / self.feed_rate_tph}
+
+    def _primary_prefix(self) -> str:
+        """'<primary mill>: ' on a circuit with several mills (whose summary line of power,
+        specific energy and filling is that mill's alone), else ''."""
+        if len(self.mill_speeds) < 2:
+            return ""
+        return f"{next(iter(self.mill_speeds))}: "
+
     def _mill_lines(self) -> list[str]:
         """A circuit with several mills: each mill's figures, the bottleneck, the settings."""
         if len(self.mill_speeds) < 2:
             return []
-        lines = ["  mills:"]
-        for name, r in self._mills_report().items():
+        mills = self._mills_report()
+        totals = self._circuit_totals()
+        # the circuit's figures: the line above is the primary mill's alone (a minimised
+        # specific energy is the circuit's, every mill's power over the fresh feed)
+        lines = [f"  mills (circuit {totals['circuit_power_kW']:.0f} kW, "
+                 f"{totals['circuit_specific_energy_kWh_per_t']:.2f} kWh/t of fresh feed):"]
+        for name, r in mills.items():
             fill = (f"filling {r['filling']:.3f} of {r['filling_limit']:.3g}"
                     if r["filling_limit"] is not None
                     else f"filling {r['filling']:.3f} (its ball filling)")

@@ -261,3 +261,17 @@ def test_an_unmeetable_ball_mill_power_limit_names_its_fixed_speed(opt, base):
                                              r"of ball_mill is fixed at 75\.0 % of critical "
                                              r"\(--speed-bounds ball_mill=LO:HI"):
         opt.solve(OptimisationSpec(mill_power_max_kw={"ball_mill": 3000.0}), start=base)
+
+
+def test_the_summary_tells_the_primary_mills_figures_from_the_circuits(base):
+    """`--minimise specific_energy` printed "specific_energy = 14 kWh/t" (the circuit's)
+    above "net power 2834 kW, specific energy 6.12 kWh/t" (the SAG mill's alone), with no
+    word of which is which and no circuit total."""
+    rep = base.report()
+    total = sum(r["power_kW"] for r in rep["mills"].values())
+    assert rep["circuit_power_kW"] == pytest.approx(total)
+    assert rep["circuit_specific_energy_kWh_per_t"] == pytest.approx(total / base.feed_rate_tph)
+    text = base.summary()
+    assert "\n  sag: net power " in text
+    assert f"  mills (circuit {total:.0f} kW, {total / base.feed_rate_tph:.2f} kWh/t of fresh " \
+           f"feed):" in text
