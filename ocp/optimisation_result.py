@@ -15,6 +15,10 @@ from gtmms_casadi.steady_state import SteadyState
 
 from .optimisation_spec import OptimisationSpec, _spec_dict
 
+#: |IPOPT multiplier| (scaled rows and decisions) under which an active limit's marginal
+#: value is barrier noise: a flat direction (the real ones of the examples are above 1e-3).
+FLAT_MULTIPLIER = 1e-7
+
 
 @dataclass
 class ConstraintReport:
@@ -134,8 +138,15 @@ class OptimisationResult:
                  "  constraints (marginal value of the limit):"]
         for c in self.constraints:
             flag = "ACTIVE" if c.active else "      "
-            # an inactive limit's marginal value is zero (IPOPT leaves ~1e-10 of barrier noise)
-            value = f"{c.marginal:+.4g} {c.marginal_unit}" if c.active else "-"
+            # an inactive limit's marginal value is zero (IPOPT leaves ~1e-10 of barrier noise);
+            # so is an active one's at that noise level (a flat direction: a fixed ball-mill
+            # speed, a sump water that changes nothing), printed as 0, not as +2e-09
+            if not c.active:
+                value = "-"
+            elif abs(c.multiplier) < FLAT_MULTIPLIER:
+                value = f"0 {c.marginal_unit} (flat)"
+            else:
+                value = f"{c.marginal:+.4g} {c.marginal_unit}"
             lines.append(f"    {flag} {c.name:<34s} {c.value:10.4g} {c.sense} {c.limit:<10.4g} "
                          f"{c.unit:<10s} {value}")
         return "\n".join(lines)

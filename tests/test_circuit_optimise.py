@@ -275,3 +275,15 @@ def test_the_summary_tells_the_primary_mills_figures_from_the_circuits(base):
     assert "\n  sag: net power " in text
     assert f"  mills (circuit {total:.0f} kW, {total / base.feed_rate_tph:.2f} kWh/t of fresh " \
            f"feed):" in text
+
+
+def test_a_flat_directions_marginal_prints_as_zero(base):
+    """The ball mill's fixed speed changes no throughput (its r/d* do not depend on its
+    power): the summary printed its barrier noise, "-1.316e-09 t/h per % of critical
+    speed", as a marginal value."""
+    c = base.constraint("speed", "ball_mill speed fixed")
+    assert c.active and abs(c.multiplier) < 1e-7
+    line = next(x for x in base.summary().splitlines() if "ball_mill speed fixed" in x)
+    assert line.endswith("0 t/h per % of critical speed (flat)")
+    sag = next(x for x in base.summary().splitlines() if "filling sag" in x and "ACTIVE" in x)
+    assert "(flat)" not in sag and "+" in sag
