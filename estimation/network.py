@@ -192,6 +192,23 @@ class Network:
         return {s: find(s) for s in self.streams}
 
 
+def _unobservable_of(Au: np.ndarray, unknown_index: np.ndarray) -> set:
+    """The unmeasured variables that the data do not determine: those a direction
+    ``du`` with ``A_u du = 0`` moves (a non-zero row of the null space of ``A_u``), so
+    that the balances hold along a line of values (Crowe et al. 1983's unobservable
+    variables; e.g. the split of an unsieved stream between two components when only
+    the blend was sized)."""
+    from scipy.linalg import null_space
+
+    if not Au.shape[1]:
+        return set()
+    N = null_space(Au, rcond=1e-10) if Au.shape[0] else np.eye(Au.shape[1])
+    if not N.shape[1]:
+        return set()
+    moved = np.linalg.norm(N, axis=1) > 1e-6
+    return {int(i) for i in unknown_index[moved]}
+
+
 # ----------------------------------------------------------------------------- result
 
 @dataclass
@@ -674,7 +691,7 @@ class Reconciler:
             Q = null_space(Au.T, rcond=1e-10).T if Au.size else np.eye(A.shape[0])
         else:
             Q = np.eye(A.shape[0])
-        self._unobservable = self._unobservable_of(Au, np.flatnonzero(unknown))
+        self._unobservable = _unobservable_of(Au, np.flatnonzero(unknown))
         B = Q @ Am * sig[measured]
         if B.size:
             U, S, Vt = np.linalg.svd(B, full_matrices=False)
@@ -724,23 +741,6 @@ class Reconciler:
             "n_redundant": n_red, "z_critical": {f"{k:g}": v for k, v in zc.items()},
             "flagged": flagged,
         }, z, red, e_all, order, equivalent, zc
-
-    @staticmethod
-    def _unobservable_of(Au: np.ndarray, unknown_index: np.ndarray) -> set:
-        """The unmeasured variables that the data do not determine: those a direction
-        ``du`` with ``A_u du = 0`` moves (a non-zero row of the null space of ``A_u``), so
-        that the balances hold along a line of values (Crowe et al. 1983's unobservable
-        variables; e.g. the split of an unsieved stream between two components when only
-        the blend was sized)."""
-        from scipy.linalg import null_space
-
-        if not Au.shape[1]:
-            return set()
-        N = null_space(Au, rcond=1e-10) if Au.shape[0] else np.eye(Au.shape[1])
-        if not N.shape[1]:
-            return set()
-        moved = np.linalg.norm(N, axis=1) > 1e-6
-        return {int(i) for i in unknown_index[moved]}
 
     def solve(self, eliminate: bool = True, max_eliminations: int = 5,
               values=None) -> Reconciliation:
