@@ -42,8 +42,6 @@ Units: mass t, flow t/h, power kW, sizes mm, volumes m3.
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import casadi as ca
 import numpy as np
 
@@ -133,18 +131,6 @@ class GtmmsMillModel(MillEquations, MillBalance, MillParameters, MillFunctions, 
         self._balance_terms = bal
         self._dae_jacobian = None
         self._state_jacobian = None
-
-    def _substitute_rate_scalars(self, bal) -> SimpleNamespace:
-        """Put the rate scalars' expressions (:meth:`MillBalance._rate_scalars`) into the
-        balance ``bal`` (in place, in one substitution so shared sub-expressions stay shared)
-        and return the balance on the symbols (sym, expr, xdot, s, b) for the Jacobian."""
-        sym = ca.vertcat(*[s for s, _ in self._theta])
-        expr = ca.vertcat(*[e for _, e in self._theta])
-        form = SimpleNamespace(sym=sym, expr=expr, xdot=bal.xdot, s=list(bal.s), b=list(bal.b))
-        nb = len(bal.s)
-        out = ca.substitute([bal.xdot, *bal.s, *bal.b], [sym], [expr])
-        bal.xdot, bal.s, bal.b = out[0], out[1:1 + nb], out[1 + nb:]
-        return form
 
     # ------------------------------------------------------------------ helpers
     def size_at_passing(self, passing, fraction: float):

@@ -117,6 +117,18 @@ class MillBalance:
         self._theta.append((power, ca.vertcat(*[S[ci] * segment_power for ci in range(C)])))
         return adjust, power
 
+    def _substitute_rate_scalars(self, bal) -> SimpleNamespace:
+        """Put the rate scalars' expressions (:meth:`_rate_scalars`) into the
+        balance ``bal`` (in place, in one substitution so shared sub-expressions stay shared)
+        and return the balance on the symbols (sym, expr, xdot, s, b) for the Jacobian."""
+        sym = ca.vertcat(*[s for s, _ in self._theta])
+        expr = ca.vertcat(*[e for _, e in self._theta])
+        form = SimpleNamespace(sym=sym, expr=expr, xdot=bal.xdot, s=list(bal.s), b=list(bal.b))
+        nb = len(bal.s)
+        out = ca.substitute([bal.xdot, *bal.s, *bal.b], [sym], [expr])
+        bal.xdot, bal.s, bal.b = out[0], out[1:1 + nb], out[1 + nb:]
+        return form
+
     def _breakage_terms(self, par, agg, ci, k, adjust, power, e_dem, weights):
         """Specific breakage rate s (1/h) and breakage matrix b of component ci in segment k,
         given its adjustment factor A_c (-) and power S_c P_k (kW)."""
