@@ -24,6 +24,7 @@ import casadi as ca
 import numpy as np
 
 from .circuit_checks import CircuitChecks
+from .circuit_jacobian import CircuitJacobian
 from .gtmms_mill_model import evaluate_outputs
 from .layout import MillLayout
 from .mill_functions import output_kinds
@@ -33,7 +34,7 @@ from .units.flowsheet import SymbolicCircuit, unit_parameter_defaults, with_para
 from .units.gtmms_mill import fresh_feed_stream
 
 
-class CircuitSystem(CircuitChecks):
+class CircuitSystem(CircuitChecks, CircuitJacobian):
     """The circuit's layout, parameters, CasADi Functions and numbers (module docstring).
 
     Attributes
@@ -143,32 +144,6 @@ class CircuitSystem(CircuitChecks):
             inlet = m.inlet_vector(circuit.assembly.inlet(m.name, a.streams))
             a.others_g_z.append(ca.vertcat(t.g_z, inlet))
             a.others_g.append(ca.vertcat(t.g, a.closed(inlet)))
-
-    @property
-    def dae_jacobian(self) -> ca.Function:
-        """Jacobian of the DAE in (x, z): (x, z, u, p) -> (xdot_x, xdot_z, alg_x, alg_z),
-        built on first use.  d xdot / dx is block diagonal (every unit's balance sees the
-        others through its lifted inlet only): each mill's own assembled block
-        (:attr:`GtmmsMillModel.state_jacobian`), the sumps' by AD; the rest by AD."""
-        if self._dae_jacobian is None:
-            L, sym = self.layout, self._sym
-            x, z, u, p = sym["x"], sym["z"], sym["u"], sym["p"]
-            first = self.first
-            speed = u[L.inputs.slice("speed")]
-            blocks = [first.xdot_x(x[:first.n_x], z[:first.n_z], speed, self._first_p)]
-            if "sump_solids" in L.state:
-                rows = slice(L.n_mill_states, L.state.blocks["sump_water"].slice.stop)
-                blocks.append(ca.jacobian(sym["xdot"][rows], x[rows]))
-            for j, m in enumerate(self.mill_units):
-                key = f"unit:{m.name}"
-                blocks.append(m.xdot_x(x[L.state.slice(key)], z[L.lifted.slice(key)],
-                                       u[L.inputs.index("unit_speed", j)], self._unit_p[j]))
-            self._dae_jacobian = ca.Function(
-                "dae_jacobian", [x, z, u, p],
-                [ca.diagcat(*blocks), ca.jacobian(sym["xdot"], z), ca.jacobian(sym["alg"], x),
-                 ca.jacobian(sym["alg"], z)],
-                ["x", "z", "u", "p"], ["xdot_x", "xdot_z", "alg_x", "alg_z"])
-        return self._dae_jacobian
 
     # ------------------------------------------------------------------ numbers
     def evaluate_outputs(self, x, u, p) -> dict:

@@ -125,6 +125,20 @@ class GtmmsMillUnit:
         """d xdot / d x of the unit (its model's assembled Jacobian)."""
         return self.model.state_jacobian(x, z, self.local_inputs(speed), p)
 
+    def xdot_z(self, x, z, speed, p):
+        """d xdot / d z of the unit, (n_x, n_z): its model's chain rule through the rate
+        scalars (:attr:`GtmmsMillModel.dae_jacobian`).  The unit's xdot reads z through its
+        own lifted block only (its inlet stream is the block's last rows), so these are all
+        its nonzero columns in the circuit's d xdot / dz."""
+        return self.state_jacobians(x, z, speed, p)[1]
+
+    def state_jacobians(self, x, z, speed, p) -> tuple:
+        """(d xdot / dx, d xdot / dz) of the unit from one call of its model's dae_jacobian:
+        inlined on the circuit's symbols, the two share the rate terms (s, t, b) instead of
+        building them twice (as :meth:`xdot_x` and :meth:`xdot_z` called apart would)."""
+        jac = self.model.dae_jacobian(x, z, self.local_inputs(speed), p)
+        return jac[0], jac[1]
+
     def initial_state(self) -> np.ndarray:
         return self.model.initial_state()
 
