@@ -88,9 +88,11 @@ class SpecResolution:
         sp = m.config.mill.speed_fraction
         s_lo, s_hi = speed_bounds or (sp, sp)
         if speed_bounds is not None:
+            # on a circuit with several mills, say which mill's speed it is
+            key = (f"speed bounds of mill {self.mills[0].name} (--speed-bounds)"
+                   if len(self.mills) > 1 else "speed_bounds (--speed-bounds)")
             for v in (s_lo, s_hi):
-                check_speed_fraction(v, m.config.power.model,
-                                     key="speed_bounds (--speed-bounds)")
+                check_speed_fraction(v, m.config.power.model, key=key)
         power_max = m.config.mill.installed_power_kw if spec.power_max_kw is None \
             else spec.power_max_kw
         r = _Resolved(weights, unit, ref, sense, prod_w, levels, power_max,

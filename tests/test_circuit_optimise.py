@@ -161,6 +161,9 @@ def test_product_size_marginal_matches_a_re_solve(opt, base):
     ({"crusher_setting_bounds": {None: (6.0, 60.0)}}, r"K2 = 4 K1"),
     ({"screen_cut_bounds": {"grate": (8.0, 20.0)}}, r"--screen-cut: unknown screen 'grate'"),
     ({"mill_speed_bounds": {"ball_mill": (0.2, 0.8)}}, r"speed bounds of mill ball_mill"),
+    # the primary mill's bounds named by its mill (was "speed_bounds (--speed-bounds): 0.3")
+    ({"speed_bounds": (0.3, 0.8)}, r"speed bounds of mill sag \(--speed-bounds\): 0\.3 is "),
+    ({"mill_speed_bounds": {"sag": (0.3, 0.8)}}, r"speed bounds of mill sag \(--speed-bounds"),
     # the perfect-mixing ball mill's own range (0.4, 0.9), not Morrell's [0.56, 0.96]: 0.95
     # passed before, though the unit's config refuses it
     ({"mill_speed_bounds": {"ball_mill": (0.8, 0.95)}},
