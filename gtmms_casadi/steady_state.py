@@ -522,10 +522,10 @@ class SteadyStateSolver(SteadyStateGuess, SteadyStateDiagnosis):
                          method=method, solver_name="ipopt", newton_iterations=newton_its)
         if status not in (SUCCEEDED, ACCEPTABLE):
             if raise_on_failure:
-                self._no_rate_context = None
+                self._no_rate_context = self._mills_at_limit = None
                 message = self.explain_failure(w0, w, u, p, status, iterations, residual,
                                                search=diagnose)
-                message += self._mills_words(w[:self.nx], u, p)
+                message += self._mills_at_limit or self._mills_words(w[:self.nx], u, p)
                 context = self._no_rate_context
                 if diagnose and guess is None and context is not None:
                     # no feed rate at all solved from the cold start: not evidence of an

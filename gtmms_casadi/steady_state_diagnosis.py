@@ -21,9 +21,10 @@ from .steady_state_limits import (DOMAIN_MARGIN, MAX_FILLING, OVERLOAD_SEARCH_SO
 class SteadyStateDiagnosis:
     """The failure explanations of the steady-state solver (module docstring)."""
 
-    def _mills_words(self, x, u, p) -> str:
-        """A circuit with several mills: each mill's filling at a (failed) point against its
-        cap, naming the one nearest its cap (the one that overloads)."""
+    def _mills_words(self, x, u, p, at: str = "at the last iterate") -> str:
+        """A circuit with several mills: each mill's filling at a point against its cap,
+        naming the one nearest its cap (the one that overloads); ``at`` says which point
+        (the failed solve's last iterate, or the largest feed found with a steady state)."""
         m = self.model
         if not m.mill_units or not np.all(np.isfinite(x)):
             return ""
@@ -43,7 +44,7 @@ class SteadyStateDiagnosis:
             if worst is None or J / cap > worst[1]:
                 worst = (name, J / cap)
         head = f"; the mill that overloads is {worst[0]!r}" if worst else ""
-        return f"{head} (fillings at the last iterate: {', '.join(parts)})"
+        return f"{head} (fillings {at}: {', '.join(parts)})"
 
     def explain_failure(self, w0, w, u, p, status: str, iterations: int, residual: float,
                         search: bool = True) -> str:
@@ -102,7 +103,12 @@ class SteadyStateDiagnosis:
                                              u=u, tail=tail, residual=residual)
                 return self._no_rate_message(self._no_rate_context)
             if found is not None:
-                f_ok, j_ok, f_bad = found
+                f_ok, j_ok, f_bad, state_ok = found
+                # which mill overloads is read where the circuit still has a steady state:
+                # a failed solve's last iterate may have every mill past its cap
+                self._mills_at_limit = self._mills_words(
+                    state_ok.x, state_ok.u, p,
+                    at=f"at {f_ok:.3g} t/h, the largest feed rate found with a steady state")
                 where = (f"against {self._cap_words(u)}" if j_ok >= 0.95 * cap else
                          f"where the steady state turns back, below {self._cap_words(u)} "
                          f"(past the power peak more load draws less power)")
@@ -232,9 +238,9 @@ class SteadyStateDiagnosis:
         return f"{what} is {kind}: {why}"
 
     def _overload_limit(self, u, p, max_solves: int = OVERLOAD_SEARCH_SOLVES):
-        """(feed with a steady state, its filling, feed without) by warm-started geometric
-        bisection in feed rate at the water-to-solids ratio of ``u``, at most ``max_solves``
-        solves; (None, lowest feed tried) if no rate solves."""
+        """(feed with a steady state, its filling, feed without, the steady state there) by
+        warm-started geometric bisection in feed rate at the water-to-solids ratio of ``u``,
+        at most ``max_solves`` solves; (None, lowest feed tried) if no rate solves."""
         m = self.model
         L = m.layout
         solves = 0
@@ -278,5 +284,5 @@ class SteadyStateDiagnosis:
                 hi = mid
             except InputError:
                 hi = mid
-        return lo, lo_state.filling, hi
+        return lo, lo_state.filling, hi, lo_state
 
