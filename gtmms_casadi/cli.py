@@ -163,8 +163,13 @@ def cmd_steady(args) -> int:
             from .flowsheet_plotting import flowsheet_summary_lines
 
             back = report["flowsheet"]["circulating_streams"]
-            load = (f"circulating load {100 * report['circulating_load']:.1f} % "
-                    f"({', '.join(back)} / fresh feed)" if back else "open circuit (no recycle)")
+            if len(back) > 1:
+                # one load per loop (printed below): their sum mixes loops of different mills
+                load = f"recycles {', '.join(back)} (circulating loads below)"
+            else:
+                load = (f"circulating load {100 * report['circulating_load']:.1f} % "
+                        f"({', '.join(back)} / fresh feed)" if back else
+                        "open circuit (no recycle)")
             print(f"  circuit: {load}; streams:")
             for line in flowsheet_summary_lines(report):
                 print(f"    {line}")
