@@ -55,7 +55,7 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from tqdm import tqdm
@@ -73,7 +73,7 @@ from .scenario import CONTROLLERS, LKAB_LIMITS, SCENARIOS, Scenario, load_scenar
 from estimation.inputs import HARDNESS_RANGE, hardness_parameter_index, with_hardness
 
 from .mpc import FeedRateMPC, coarse_config, model_inputs
-from .pi import PIController, fit_fopdt, simc_tuning
+from .pi import PIController, feed_at_filling, fit_fopdt, simc_tuning
 
 
 @dataclass
@@ -214,26 +214,21 @@ class ClosedLoop:
 
     def weight_at_filling(self, target: float) -> float:
         """Mill weight (t) of the steady state whose filling is ``target`` at the initial
-        blend: bisection on the feed rate (filling rises with feed)."""
+        blend: bisection on the feed rate (filling rises with feed),
+        :func:`ocp.pi.feed_at_filling`, its steady states cached across the targets of this
+        loop (the PI back-off search asks for a target per trial; their bisections share
+        their first midpoints)."""
         sc = self.sc
-        lo, hi = 0.05 * self.feed0, 2.0 * self.feed0
-        guess = ss = None
-        for _ in range(40):
-            mid = 0.5 * (lo + hi)
-            try:   # Ctrl-C is a KeyboardInterrupt, not "no steady state at this feed"
-                with interruptible("the PI set-point's steady state"):
-                    trial = self.ss_solver.solve(self._u(mid, sc.share_start), self.p,
-                                                 guess=guess, diagnose=False)
-            except SolverError:
-                hi = mid
-                continue
-            guess = ss = trial
-            if ss.filling > target:
-                hi = mid
-            else:
-                lo = mid
-            if abs(ss.filling - target) < 1e-4:
-                break
+
+        def solve(feed, guess):
+            # Ctrl-C is a KeyboardInterrupt, not "no steady state at this feed"
+            with interruptible("the PI set-point's steady state"):
+                return self.ss_solver.solve(self._u(feed, sc.share_start), self.p,
+                                            guess=guess, diagnose=False)
+
+        caches = self.__dict__.setdefault("_ss_caches", {})
+        cache = caches.setdefault((sc.share_start, self.feed0, self.p.tobytes()), {})
+        ss = feed_at_filling(solve, target, 0.05 * self.feed0, 2.0 * self.feed0, cache=cache)
         if ss is None:
             raise SolverError(f"PI set-point: no steady state between {0.05 * self.feed0:.0f} "
                               f"and {2 * self.feed0:.0f} t/h")
@@ -254,21 +249,24 @@ class ClosedLoop:
                             feed0_tph=self.feed0)
 
     def pi_meeting_limits(self, *, tol_filling: float = 0.0025,
-                          max_backoff: float | None = None):
+                          max_backoff: float | None = None, known: dict | None = None):
         """The best PI an operator could run: the smallest filling back-off of its weight
         set-point (bisection to ``tol_filling``) at which the PI run meets every limit over
         the scenario (no violation of filling, power or P80 on the same noise draw).
 
         Returns (result, backoff, search) with ``search`` the list of (backoff, meets
         limits, mean throughput) tried; ``result`` is None if even ``max_backoff`` (default:
-        down to a filling of 0.10) violates a limit.
+        down to a filling of 0.10) violates a limit.  known: {back-off: PI run} already run
+        on this loop (the PI baseline at the scenario's back-off), used instead of a rerun
+        (the same run: same set-point, gains and noise draw).
         """
         sc = self.sc
         top = (sc.max_filling - 0.10) if max_backoff is None else max_backoff
         search = []
 
         def trial(backoff):
-            res = self.run("pi", pi_backoff=backoff)
+            res = (known or {}).get(backoff)
+            res = self.run("pi", pi_backoff=backoff) if res is None else replace(res)
             ok = res.metrics["meets_limits"]
             search.append((backoff, ok, res.metrics["mean_throughput_tph"]))
             return res, ok
@@ -944,7 +942,9 @@ def run_study(plant: MillModel, scenario: Scenario, *,
         elif c == "pi":
             res = loop.run("pi")
         else:
-            res, backoff, search = loop.pi_meeting_limits()
+            baseline = runs.get("PI")
+            res, backoff, search = loop.pi_meeting_limits(
+                known={scenario.pi_backoff_filling: baseline} if baseline else None)
             pi_search = {"backoff_filling": backoff,
                          "tried": [{"backoff_filling": b, "meets_limits": ok,
                                     "mean_throughput_tph": f} for b, ok, f in search]}

@@ -229,3 +229,30 @@ def test_each_limit_binds_and_holds(small, limit):
         moves = np.diff([40.0] + p["feed_tph"])
         assert moves[0] == pytest.approx(1.0, abs=1e-6)
         assert np.max(np.abs(moves)) <= 1.0 + 1e-6
+
+
+def test_the_pi_search_reuses_the_pi_baseline_run_it_would_repeat(small, monkeypatch):
+    """The back-off search starts at the scenario's back-off, the PI baseline's own: that
+    trial is the baseline run (same set-point, gains, noise draw), taken over, not rerun;
+    the search's outcome is the same as with the rerun."""
+    from ocp.closed_loop import ClosedLoop
+
+    m, _ = small
+    sc = Scenario(**SMALL_SCENARIO)
+    calls = []
+    original = ClosedLoop.run
+
+    def counted(self, controller="mpc", *args, **kwargs):
+        calls.append((controller, kwargs.get("pi_backoff")))
+        return original(self, controller, *args, **kwargs)
+
+    monkeypatch.setattr(ClosedLoop, "run", counted)
+    study = run_study(m, sc, controllers=("pi", "pi_meeting_limits"))
+    first = study["pi_search"]["tried"][0]
+    assert first["backoff_filling"] == sc.pi_backoff_filling
+    assert ("pi", sc.pi_backoff_filling) not in calls          # not rerun
+    assert first["mean_throughput_tph"] == study["metrics"]["PI"]["mean_throughput_tph"]
+    loop = ClosedLoop(m, sc)
+    rerun = loop.run("pi", pi_backoff=sc.pi_backoff_filling)
+    assert rerun.metrics["mean_throughput_tph"] == first["mean_throughput_tph"]
+    assert study["metrics"]["PI"]["meets_limits"] == first["meets_limits"]
