@@ -164,7 +164,8 @@ class ClosedLoop:
         self.max_power = (cfg.mill.installed_power_kw if sc.max_power_kw is None
                           else sc.max_power_kw)
         #: a circuit with several mills: each mill's limits (its own first)
-        self.mill_limits = mill_limits_of(plant, sc, self.max_power)
+        self.mill_limits = mill_limits_of(plant, sc, self.max_power,
+                                          held=sc.controller != "ipopt")
         self.sim = Simulator(plant, {"abstol": 1e-7, "reltol": 1e-7})
         self.ss_solver = SteadyStateSolver(plant)
         with interruptible("the initial steady state"):
@@ -307,6 +308,9 @@ class ClosedLoop:
         if kind == "ipopt":
             settings = self._ipopt_settings(options, settings)
         model = model or controller_model_of(self.plant, sc.controller_model)
+        if kind != "ipopt" and "mill_limits" not in settings:
+            # a circuit's other mills: held by the condensed controllers (and multi-stage)
+            settings = {**settings, "mill_limits": held_mill_limits(self.mill_limits)}
         s = sc.mpc_settings(max_power_kw=self.max_power, component=self.component, **settings)
         with interruptible("the MPC's reference steady state"):
             ref = SteadyStateSolver(model).solve(self._u(self.feed0, sc.share_start, model))
@@ -823,14 +827,16 @@ def _progress_bar(samples: int, name: str, enabled: bool):
                 disable=not enabled, mininterval=0.5, leave=True, dynamic_ncols=True)
 
 
-def mill_limits_of(plant: MillModel, sc: Scenario, own_max_power_kw: float) -> dict:
+def mill_limits_of(plant: MillModel, sc: Scenario, own_max_power_kw: float, *,
+                   held: bool = True) -> dict:
     """mill -> {"max_filling", "max_power_kw", "held_by_mpc"} of a circuit with several
     mills (the configuration's own first: the scenario's ``max_filling`` and power limit;
     each other mill: its ``mill_limits`` entry, the power limit defaulting to its installed
     power, no filling limit unless given); {} for one mill.  A power limit above a mill's
     installed power is refused (InputError naming the key).  The MPC holds the own mill's
-    limits and the product's P80; the other mills' are monitored (trends, metrics): its
-    prediction carries the configuration's own mill's outputs only (docs/mpc.md)."""
+    limits and the product's P80; the other mills' too when ``held`` (the condensed
+    controllers: rows of their prediction's extra outputs, :func:`held_mill_limits`), else
+    (the IPOPT controller) they are monitored (trends, metrics) (docs/mpc.md)."""
     if not plant.mill_units:
         return {}
     names = plant.mill_names
@@ -844,8 +850,16 @@ def mill_limits_of(plant: MillModel, sc: Scenario, own_max_power_kw: float) -> d
                              f"above the installed power of mill {m.name!r}, "
                              f"{m.installed_power_kw:g} kW")
         out[m.name] = {"max_filling": lim.get("max_filling"), "max_power_kw": float(p_max),
-                       "held_by_mpc": False}
+                       "held_by_mpc": held}
     return out
+
+
+def held_mill_limits(mill_limits: dict) -> dict:
+    """The ``MPCSettings.mill_limits`` of a circuit: the other mills' limits of
+    :func:`mill_limits_of` (not the own mill's first entry, held as max_filling and
+    max_power_kw) that the MPC holds."""
+    return {m: {"max_filling": lim["max_filling"], "max_power_kw": lim["max_power_kw"]}
+            for m, lim in list(mill_limits.items())[1:] if lim["held_by_mpc"]}
 
 
 def mill_trend_keys(mill_limits: dict) -> tuple:

@@ -136,6 +136,10 @@ def _not_applied_message(who: str, out: StepOutcome) -> str:
 #: Slack units of the output constraints (as FeedRateMPC: 1 % filling, 100 kW, 1 % passing,
 #: 1 t/h), in the order of ocp.mpc.CONSTRAINTS.
 SLACK_UNIT = np.array([0.01, 100.0, 0.01, 1.0])
+#: The rows of another mill of a circuit (``MPCSettings.mill_limits``): kind -> (the
+#: predictor's output, the limit's key, slack unit: 100 kW, 1 % filling as the own mill's).
+MILL_ROWS = {"mill_power": ("power_kw", "max_power_kw", 100.0),
+             "mill_filling": ("filling", "max_filling", 0.01)}
 
 #: QP solvers shipped in the CasADi wheel and their options (``CondensedOptions.qp_solver``);
 #: benchmarks/bench_mpc.py --qp compares them.
@@ -383,7 +387,7 @@ class CondensedMPC(SQPProblem):
             water_ratio=self.water_ratio, speed=self.speed, product_size_mm=s.product_size_mm,
             product_component=s.product_component, mv_columns=[mv.column for mv in self.mvs],
             target_size_mm=s.setpoint if s.objective_kind == "p80" else None,
-            newton_tol=o.newton_tol, newton_max_iter=o.newton_max_iter,
+            extra_outputs=tuple(s.mill_limits), newton_tol=o.newton_tol, newton_max_iter=o.newton_max_iter,
             exact_sensitivities=o.exact_sensitivities, jit=o.jit)
         pr.core.refresh_ratio = o.newton_refresh_ratio
         return pr
@@ -443,6 +447,10 @@ class CondensedMPC(SQPProblem):
             rows += [("product", k) for k in range(N)]
         if s.terminal:
             rows.append(("terminal", N - 1))
+        # the other mills of a circuit: (kind, sample, mill) per limit given
+        for name, lim in s.mill_limits.items():
+            rows += [(kind, k, name) for kind, (_, key, _) in MILL_ROWS.items()
+                     if lim.get(key) is not None for k in range(N)]
         self.rows = rows
         self._row_arrays(rows)
         self.ne = ne = len(rows)
@@ -480,15 +488,41 @@ class CondensedMPC(SQPProblem):
 
     def _row_arrays(self, rows):
         """Per output row its sample, output column (of Prediction.y), sign over its slack
-        unit and kind index (of ocp.mpc.CONSTRAINTS): :meth:`_violations` vectorised."""
-        kinds = np.array([CONSTRAINTS.index(kind) for kind, _ in rows], dtype=int)
+        unit, slack unit, slack key (:meth:`row_key`) and limit index (of ocp.mpc.CONSTRAINTS;
+        a mill row r of a circuit: len(CONSTRAINTS) + r, its limit fixed in
+        ``_fixed_limits[r]``): :meth:`_violations` vectorised."""
         column = {"filling": 0, "power": 1, "product": 2, "terminal": 3}
         sgn = {"filling": 1.0, "power": 1.0, "product": -1.0, "terminal": -1.0}
-        self._row_k = np.array([k for _, k in rows], dtype=int)
-        self._row_o = np.array([column[kind] for kind, _ in rows], dtype=int)
-        self._row_sign = np.array([sgn[kind] for kind, _ in rows]) / SLACK_UNIT[kinds]
-        self._row_kind = kinds
+        nc, outputs = len(CONSTRAINTS), self.predictor.outputs
+        kinds, cols, signs, units = [], [], [], []
+        self._fixed_limits = np.zeros(len(rows))
+        for r, row in enumerate(rows):
+            kind = row[0]
+            if kind in MILL_ROWS:      # another mill's power (kW) or filling, <= its limit
+                out, key, unit = MILL_ROWS[kind]
+                kinds.append(nc + r)
+                cols.append(outputs.index(f"{out}:{row[2]}"))
+                signs.append(1.0)
+                units.append(unit)
+                self._fixed_limits[r] = float(self.settings.mill_limits[row[2]][key])
+            else:
+                kinds.append(CONSTRAINTS.index(kind))
+                cols.append(column[kind])
+                signs.append(sgn[kind])
+                units.append(SLACK_UNIT[kinds[-1]])
+        self._row_kind = kinds = np.array(kinds, dtype=int)
+        self._row_k = np.array([row[1] for row in rows], dtype=int)
+        self._row_o = np.array(cols, dtype=int)
+        self._row_unit = np.array(units, dtype=float)
+        self._row_sign = np.array(signs) / self._row_unit
         self._terminal = np.flatnonzero(kinds == CONSTRAINTS.index("terminal"))
+        self.slack_keys = tuple(dict.fromkeys([*CONSTRAINTS, *map(self.row_key, rows)]))
+
+    @staticmethod
+    def row_key(row) -> str:
+        """The slack key of a constraint row: its kind (ocp.mpc.CONSTRAINTS), or
+        "mill_power:<mill>" (kW) / "mill_filling:<mill>" (-) for another mill of a circuit."""
+        return row[0] if len(row) == 2 else f"{row[0]}:{row[2]}"
 
     def _plan(self, V, ctx) -> np.ndarray:
         """The (N, 4) per-sample move plan (feed t/h, planned share, speed, water t/t) of the
@@ -563,8 +597,8 @@ class CondensedMPC(SQPProblem):
         i_feed, mv_feed = self._mv("feed_rate")
         # c = sign (y - limit) / unit, the limits with the bias; the terminal row (the feed
         # does not exceed the product: load not rising) c = (F_k - product_k) / unit
-        limits = np.array([s.max_filling - bias[0], self.max_power_kw - bias[1],
-                           s.product_passing - bias[2], 0.0])
+        limits = np.concatenate([[s.max_filling - bias[0], self.max_power_kw - bias[1],
+                                  s.product_passing - bias[2], 0.0], self._fixed_limits])
         k, o, sign = self._row_k, self._row_o, self._row_sign
         c = sign * (Y[k, o] - limits[self._row_kind])
         t = self._terminal
@@ -956,13 +990,13 @@ class CondensedMPC(SQPProblem):
                               self._per_sample_delta(V, extra["lin_point"], ctx))
         c, _ = self._violations(Prediction(Y, None, pred.w, None, 0, 0, 0.0), V, ctx, False)
         e = np.maximum(c, 0.0)                      # slacks, slack units
-        slack = dict.fromkeys(CONSTRAINTS, 0.0)
-        slack_max = dict.fromkeys(CONSTRAINTS, 0.0)
-        for r, (kind, k) in enumerate(self.rows):
-            unit = SLACK_UNIT[CONSTRAINTS.index(kind)]
-            if k == 0:
-                slack[kind] = float(e[r] * unit)
-            slack_max[kind] = max(slack_max[kind], float(e[r] * unit))
+        slack = dict.fromkeys(self.slack_keys, 0.0)
+        slack_max = dict.fromkeys(self.slack_keys, 0.0)
+        for r, row in enumerate(self.rows):
+            key, unit = self.row_key(row), self._row_unit[r]
+            if row[1] == 0:
+                slack[key] = float(e[r] * unit)
+            slack_max[key] = max(slack_max[key], float(e[r] * unit))
         soft = bool(np.any(e > 1e-4))
         t_pred = s.sample_h * np.arange(1, N + 1)
         predicted = {"t_h": t_pred.tolist(), "feed_tph": feed.tolist(), "share": share.tolist(),
@@ -972,6 +1006,10 @@ class CondensedMPC(SQPProblem):
                      "water": plan[:, 3].tolist()}
         if s.objective_kind == "p80":
             predicted["passing_at_setpoint"] = Y[:, 5].tolist()
+        for name in s.mill_limits:       # another mill of a circuit (held by the MPC)
+            outs = self.predictor.outputs
+            predicted[f"power_{name}_kw"] = Y[:, outs.index(f"power_kw:{name}")].tolist()
+            predicted[f"filling_{name}"] = Y[:, outs.index(f"filling:{name}")].tolist()
         step = MPCStep(feed_tph=float(feed[0]), share=float(share[0]), status=status,
                        success=success, iterations=int(it), solve_s=solve_s,
                        objective=float(phi), slack=slack, slack_max=slack_max,
@@ -1002,8 +1040,9 @@ class CondensedMPC(SQPProblem):
         return MPCStep(outcome=out, feed_tph=float(u_prev[0]), share=float(share_lo), moves=held,
                        status=str(getattr(exc, "status", "") or "prediction_failed"),
                        success=False, iterations=0, solve_s=solve_s, objective=float("nan"),
-                       slack=dict.fromkeys(CONSTRAINTS, float("nan")),
-                       slack_max=dict.fromkeys(CONSTRAINTS, float("nan")), soft_violation=False,
+                       slack=dict.fromkeys(self.slack_keys, float("nan")),
+                       slack_max=dict.fromkeys(self.slack_keys, float("nan")),
+                       soft_violation=False,
                        predicted={"t_h": (self.settings.sample_h * np.arange(1, N + 1)).tolist(),
                                   **{k: nan for k in ("feed_tph", "share", "filling",
                                                       "power_kw", "passing", "product_tph",
@@ -1035,5 +1074,5 @@ class CondensedMPC(SQPProblem):
                 "options": asdict(self.options), "ipopt_options": {}}
 
 
-__all__ = ["OUTPUTS", "QP_SOLVER_OPTIONS", "SLACK_UNIT", "CondensedMPC", "CondensedOptions",
+__all__ = ["MILL_ROWS", "OUTPUTS", "QP_SOLVER_OPTIONS", "SLACK_UNIT", "CondensedMPC", "CondensedOptions",
            "HorizonPredictor", "Prediction"]

@@ -171,6 +171,11 @@ class MPCSettings:
     max_power_kw: power limit (default: the config's installed power).
     product_size_mm, product_passing: product spec "passing at size >= level" (P80 <= size
         for level 0.8); ``product_size_mm=None`` drops it.
+    mill_limits: a circuit with several mills: the limits of its other mills the condensed
+        controllers hold, {mill: {"max_filling": fraction of that mill's volume or None,
+        "max_power_kw": kW or None}} (rows per sample in slack units of 1 % filling and
+        100 kW, :data:`ocp.condensed.MILL_ROWS`; the mill names are checked against the model
+        by the predictor); the IPOPT controller refuses them.
     move_weight: weight of squared feed moves (normalised by feed_step_tph).
     slack_l1, slack_l2: penalties of the slacks (in units of 1 % filling, 100 kW, 1 %
         passing, 1 t/h).
@@ -209,6 +214,7 @@ class MPCSettings:
     slack_l1: float = 100.0
     slack_l2: float = 10.0
     ipopt_options: dict = field(default_factory=dict)
+    mill_limits: dict = field(default_factory=dict)
 
     def __post_init__(self):
         check.positive(self.sample_min, "sample_min (min)")
@@ -251,6 +257,21 @@ class MPCSettings:
                            open_high=True)
         for name in ("move_weight", "share_move_weight", "slack_l1", "slack_l2"):
             check.non_negative(getattr(self, name), name)
+        self._check_mill_limits()
+
+    def _check_mill_limits(self):
+        """mill_limits: {mill: {"max_filling": (0, 1] or None, "max_power_kw": > 0 or None}}."""
+        if not isinstance(self.mill_limits, dict):
+            raise InputError(f"mill_limits: must be a table of mills, got {self.mill_limits!r}")
+        for name, lim in self.mill_limits.items():
+            if not isinstance(lim, dict) or set(lim) - {"max_filling", "max_power_kw"}:
+                raise InputError(f"mill_limits.{name}: a table of 'max_filling' and "
+                                 f"'max_power_kw', got {lim!r}")
+            if lim.get("max_filling") is not None:
+                check.in_range(lim["max_filling"], f"mill_limits.{name}.max_filling", 0.0, 1.0,
+                               open_low=True)
+            if lim.get("max_power_kw") is not None:
+                check.positive(lim["max_power_kw"], f"mill_limits.{name}.max_power_kw", "kW")
 
     def _check_manipulated(self):
         mv = (("feed_rate",) + (("share",) if self.blend_control else ())
@@ -443,6 +464,10 @@ class FeedRateMPC:
                              f"(and share) for the objectives throughput, load and power; "
                              f"manipulated {list(s.manipulated)} with objective "
                              f"{s.objective!r} needs the condensed controller")
+        if s.mill_limits:
+            raise InputError(f"mill_limits {sorted(s.mill_limits)}: the collocation controller "
+                             f"(controller 'ipopt') holds the configuration's own mill only; "
+                             f"the other mills' limits need controller 'condensed'")
         L = model.layout
         self.component = s.share_component or model.components[-1]
         model.layout.component_index(self.component)

@@ -19,7 +19,9 @@ import numpy as np
 from estimation.implicit_euler import (NEWTON_REFRESH_RATIO, Evaluator,  # noqa: F401
                                        ImplicitEulerStep)
 from estimation.inputs import model_inputs
+from gtmms_casadi.errors import InputError
 from gtmms_casadi.mill import MillModel
+
 #: Outputs of the prediction, per sample (columns of Prediction.y): "passing" is the product
 #: passing at the spec size, "passing_target" at the P80 set-point's size (= "passing" when
 #: no P80 is tracked).
@@ -30,7 +32,8 @@ PLAN_COLUMNS = 4
 
 @dataclass
 class Prediction:
-    """A horizon simulation: y (N, 6) outputs at the end of each sample (:data:`OUTPUTS`),
+    """A horizon simulation: y (N, 6 + 2 per extra mill) outputs at the end of each sample
+    (:attr:`HorizonPredictor.outputs`: :data:`OUTPUTS`, then each extra mill's power and filling),
     dy (N, 5, N*nv) their derivatives in the per-sample moves (column k*nv + i: move i of
     sample k, i = 0 feed t/h, 1 share), w (N*substeps, nx+nz) the scaled step solutions,
     dw (N*substeps, nx+nz, N*nv) their derivatives in the moves, and Newton's statistics."""
@@ -64,6 +67,18 @@ class Prediction:
         return self.w + self.dw @ np.asarray(delta, dtype=float)
 
 
+def _inputs_with_defaults(m: MillModel, u):
+    """u with the input blocks a move plan does not set (a circuit's other mills' speeds,
+    ``unit_speed``, fraction of critical) at their layout defaults, as the plant's numeric
+    inputs have them: estimation.inputs.model_inputs leaves them at zero in its symbolic
+    branch (a ball mill at speed 0 draws no power in the prediction)."""
+    L = m.layout.inputs
+    for name, value in L.defaults.items():
+        if name not in ("feed_rate", "blend", "water", "speed"):
+            u[L.slice(name)] = ca.DM(np.asarray(value, dtype=float).ravel())
+    return u
+
+
 class HorizonPredictor:
     """Implicit-Euler horizon simulation of the lifted DAE with forward sensitivities in the
     moves (see the module docstring).  Built once per controller; :meth:`run` per call.
@@ -80,7 +95,7 @@ class HorizonPredictor:
     def __init__(self, model: MillModel, p, x_scale, z_scale, *, sample_h: float,
                  substeps: int, intervals: int, component: str, water_ratio: float,
                  speed: float, product_size_mm, product_component=None, nv: int = 1,
-                 mv_columns=None, target_size_mm=None,
+                 mv_columns=None, target_size_mm=None, extra_outputs=(),
                  newton_tol: float = 1e-9, newton_max_iter: int = 40,
                  exact_sensitivities: bool = False, jit: bool = False):
         self.model = m = model
@@ -101,8 +116,8 @@ class HorizonPredictor:
         # the implicit-Euler step and its Newton: the core shared with the MHE (one rule for
         # non-negative hold-ups, estimation.implicit_euler)
         self.core = core = ImplicitEulerStep(
-            m, self.p, lambda v: model_inputs(m, v[0], v[1], component, water_ratio=v[3],
-                                              speed=v[2]),
+            m, self.p, lambda v: _inputs_with_defaults(m, model_inputs(
+                m, v[0], v[1], component, water_ratio=v[3], speed=v[2])),
             PLAN_COLUMNS, self.xsc, self.zsc, h, newton_tol=newton_tol,
             newton_max_iter=newton_max_iter, who="condensed MPC", name="cmpc", jit=jit)
         self.jac_sparsity = core.jac_sparsity
@@ -118,12 +133,36 @@ class HorizonPredictor:
                    else ca.SX(1.0))
         target = (m.passing_at(product, target_size_mm) if target_size_mm is not None
                   else passing)
+        extra = self._extra_outputs(m, out, extra_outputs)
         y = ca.vertcat(filling, power, passing, ca.sum1(ca.sum2(out["product_tph"])),
-                       ca.sum1(ca.sum2(out["holdup_t"])), target)
+                       ca.sum1(ca.sum2(out["holdup_t"])), target, *extra)
+        #: the columns of y: OUTPUTS, then each extra mill's power and filling
+        self.outputs = OUTPUTS + tuple(f"{kind}:{name}" for name in extra_outputs
+                                       for kind in ("power_kw", "filling"))
         self._y = Evaluator(ca.Function("cmpc_outputs", [w, v],
                                         [y, ca.densify(ca.jacobian(y, w)),
                                          ca.densify(ca.jacobian(y, v))]))
         self.stats = core.stats
+
+    @staticmethod
+    def _extra_outputs(m: MillModel, out: dict, names) -> list:
+        """Net power (kW) and filling (-) of each named mill of a circuit (its index in
+        ``m.mill_names``; the circuit's outputs ``mill_power_kw``, ``mill_filling``)."""
+        names = tuple(names)
+        if not names:
+            return []
+        mills = list(getattr(m, "mill_names", None) or [])
+        if not mills or "mill_power_kw" not in out:
+            raise InputError(f"extra_outputs {list(names)}: the model is not a circuit with "
+                             f"several mills")
+        extra = []
+        for name in names:
+            if name not in mills:
+                raise InputError(f"extra_outputs: {name!r} is not a mill of the circuit "
+                                 f"{mills}")
+            j = mills.index(name)
+            extra += [out["mill_power_kw"][j], out["mill_filling"][j]]
+        return extra
 
     # -------------------------------------------------------------- one implicit step
     def solve_step(self, w0, xp, v, lu0=None):
@@ -188,8 +227,9 @@ class HorizonPredictor:
         xp = np.asarray(x0, dtype=float) / self.xsc
         plan = self.plan(feed, share, speed, water) if plan is None else plan
         mv = list(self.mv_columns)
-        Y = np.empty((N, len(OUTPUTS)))
-        dY = np.zeros((N, len(OUTPUTS), N * nv)) if sensitivities else None
+        ny = len(self.outputs)
+        Y = np.empty((N, ny))
+        dY = np.zeros((N, ny, N * nv)) if sensitivities else None
         W = np.empty((N * M, nw))
         dW = np.zeros((N * M, nw, N * nv)) if sensitivities else None
         Sx = np.zeros((nx, N * nv))
@@ -225,8 +265,8 @@ class HorizonPredictor:
             y, yw, yv = self._y(w, v)
             Y[k] = y
             if sensitivities:
-                yw = yw.reshape(len(OUTPUTS), nw, order="F")
-                yv = yv.reshape(len(OUTPUTS), PLAN_COLUMNS, order="F")
+                yw = yw.reshape(ny, nw, order="F")
+                yv = yv.reshape(ny, PLAN_COLUMNS, order="F")
                 dY[k, :, :cols] = yw @ Sw
                 dY[k, :, k * nv:cols] += yv[:, mv]
         return Prediction(y=Y, dy=dY, w=W, dw=dW, newton_iterations=iters, jacobians=jacs,

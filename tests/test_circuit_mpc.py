@@ -1,7 +1,8 @@
 """``gtmms mpc`` on a circuit with several mills (issue 22 item 4): the SABC circuit of
 examples/sabc_circuit.toml, the MPC moving the fresh feed; each mill's filling and power
 recorded (trends ``filling_<mill>``, ``power_<mill>_kw``), held to its limits (the own mill's
-by the MPC, the other mills' monitored and counted), drawn in the plot; ``mill_limits`` in a
+by the MPC: the own mill's and, with the condensed controllers, the other mills' too), drawn in
+the plot; ``mill_limits`` in a
 scenario file validated like every scenario key (exit 2 naming the key, before a build)."""
 
 from __future__ import annotations
@@ -76,7 +77,8 @@ def test_the_bundled_circuit_scenario_resolves(sabc):
 def test_gtmms_mpc_on_a_circuit_records_and_draws_every_mill(tmp_path, capsys):
     """End to end, three samples: each mill's filling and power are trends, the other
     mill's power limit (set below its power at the start: 3710 kW) is counted as a
-    violation, the JSON says which limits the MPC holds, the plot has the mills' row."""
+    violation (the start is the plant's), the JSON says which limits the MPC holds (every
+    one, the condensed controller), the plot has the mills' row."""
     from gtmms_casadi.cli import main
 
     body = SCENARIO.read_text(encoding="utf-8").replace(
@@ -92,7 +94,7 @@ def test_gtmms_mpc_on_a_circuit_records_and_draws_every_mill(tmp_path, capsys):
     study = json.loads(out.read_text())
     assert study["mill_limits"] == {
         "sag": {"max_filling": 0.44, "max_power_kw": 4300.0, "held_by_mpc": True},
-        "ball_mill": {"max_filling": None, "max_power_kw": 3600.0, "held_by_mpc": False}}
+        "ball_mill": {"max_filling": None, "max_power_kw": 3600.0, "held_by_mpc": True}}
     tr = study["trends"]["MPC+EKF"]
     n = len(tr["t_h"])
     for key in ("filling_sag", "power_sag_kw", "filling_ball_mill", "power_ball_mill_kw"):
@@ -107,5 +109,62 @@ def test_gtmms_mpc_on_a_circuit_records_and_draws_every_mill(tmp_path, capsys):
     assert m["max_violation"]["filling_sag"] == m["max_violation"]["filling"]
     assert m["held_moves"] == 0
     assert "ball_mill filling max 0.350, power max" in printed
-    assert "(limit 3600, monitored)" in printed
+    assert "(limit 3600)" in printed and "monitored" not in printed
     assert png.stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_the_mpc_holds_the_ball_mills_power_limit(tmp_path):
+    """The ball mill's power limit binds (issue 22 item 4,
+    examples/scenarios/sabc_ball_mill_power.toml, 1.5 h): from 450 t/h (ball mill 3634 kW)
+    the MPC raises the feed (throughput; the SAG's filling limit 0.44 is near 520 t/h, where
+    the ball mill would draw about 3718 kW) until the ball mill's 3660 kW; it comes within
+    5 kW of the limit and never exceeds it by more than 2 kW (the EKF's estimate, plant
+    noise), every step converged.  Before the ball mill's rows in the condensed QP its power
+    reached 3709 kW within the hour (monitored only)."""
+    from gtmms_casadi.cli import main
+
+    sc = ROOT / "examples" / "scenarios" / "sabc_ball_mill_power.toml"
+    out = tmp_path / "study.json"
+    assert main(["mpc", str(SABC), "--scenario", str(sc), "--baselines", "none",
+                 "--json", str(out)]) == 0
+    study = json.loads(out.read_text())
+    assert study["mill_limits"]["ball_mill"]["held_by_mpc"] is True
+    power = study["trends"]["MPC+EKF"]["power_ball_mill_kw"]
+    assert power[0] < 3640.0                       # the start is well below the limit
+    assert max(power) <= 3660.0 + 2.0              # held
+    assert max(power) >= 3660.0 - 5.0              # and binding
+    m = study["metrics"]["MPC+EKF"]
+    assert m["step_status_counts"] == {"converged": m["steps"]}
+    assert m["max_violation"]["power_ball_mill_kw"] <= 2.0
+
+
+def test_the_predictor_carries_the_other_mills_outputs(sabc):
+    """The prediction's extra outputs are the circuit's own mill_power_kw / mill_filling of
+    the ball mill (at its configured speed, not the zero the symbolic inputs left), and an
+    unknown mill is refused naming it."""
+    import numpy as np
+
+    from gtmms_casadi.errors import InputError
+    from gtmms_casadi.mill import MillModel
+    from gtmms_casadi.steady_state import SteadyStateSolver
+    from ocp.prediction import OUTPUTS, HorizonPredictor
+
+    m = MillModel(sabc)
+    ss = SteadyStateSolver(m).solve()
+    kw = dict(sample_h=5 / 60, substeps=1, intervals=2, component=m.components[-1],
+              water_ratio=sabc.feed["water_tph"] / sabc.feed["rate_tph"],
+              speed=sabc.mill.speed_fraction, product_size_mm=None)
+    xs = np.maximum(np.abs(ss.x), 1e-6)
+    zs = np.maximum(np.abs(ss.z), 1e-6)
+    pr = HorizonPredictor(m, m.parameter_values(), xs, zs, extra_outputs=("ball_mill",), **kw)
+    assert pr.outputs == OUTPUTS + ("power_kw:ball_mill", "filling:ball_mill")
+    feed = float(sabc.feed["rate_tph"])
+    share = float(m._nominal_blend()[-1] / m._nominal_blend().sum())
+    pred = pr.run(ss.x, feed, share)
+    o = m.evaluate_outputs(ss.x, ss.u, m.parameter_values())
+    assert pred.y.shape == (2, len(OUTPUTS) + 2) and pred.dy.shape[1] == len(OUTPUTS) + 2
+    assert abs(pred.y[0, 6] - float(np.atleast_1d(o["mill_power_kw"])[1])) < 1.0
+    assert abs(pred.y[0, 7] - float(np.atleast_1d(o["mill_filling"])[1])) < 1e-3
+    with pytest.raises(InputError, match=r"extra_outputs: 'ball_mil' is not a mill"):
+        HorizonPredictor(m, m.parameter_values(), xs, zs, extra_outputs=("ball_mil",), **kw)
