@@ -168,3 +168,49 @@ def test_the_predictor_carries_the_other_mills_outputs(sabc):
     assert abs(pred.y[0, 7] - float(np.atleast_1d(o["mill_filling"])[1])) < 1e-3
     with pytest.raises(InputError, match=r"extra_outputs: 'ball_mil' is not a mill"):
         HorizonPredictor(m, m.parameter_values(), xs, zs, extra_outputs=("ball_mil",), **kw)
+
+
+def test_the_multistage_controller_holds_the_other_mills_limits_too(sabc):
+    """The multi-stage tree (here over the share) holds the ball mill's power through its
+    base controller's rows: from 450 t/h (3634 kW) against 3640 kW its plan's predicted
+    ball-mill power stays at the limit (within 0.5 kW) and reaches it at the horizon's end."""
+    import dataclasses
+
+    from gtmms_casadi.mill import MillModel
+    from ocp.closed_loop import ClosedLoop
+
+    sc = resolve_scenario(str(ROOT / "examples" / "scenarios" / "sabc_ball_mill_power.toml"),
+                          sabc)
+    sc = dataclasses.replace(sc, robust_share_offsets=[-0.02, 0.0, 0.02],
+                             mill_limits={"ball_mill": {"max_power_kw": 3640.0}})
+    loop = ClosedLoop(MillModel(sabc), sc)
+    mpc = loop.build_mpc()
+    assert type(mpc).__name__ == "MultiStageMPC"
+    assert mpc.base.settings.mill_limits == {"ball_mill": {"max_filling": None,
+                                                           "max_power_kw": 3640.0}}
+    st = mpc.step(loop.x0, 0.0, [450.0, sc.share_start, loop.speed, loop.water_ratio])
+    assert st.success
+    power = st.predicted["power_ball_mill_kw"]
+    assert max(power) <= 3640.5 and max(power) >= 3639.0
+    assert st.slack_max["mill_power:ball_mill"] < 0.5
+
+
+def test_the_ipopt_controller_refuses_other_mills_limits(sabc):
+    """The collocation controller holds the own mill only: MPCSettings.mill_limits with
+    controller 'ipopt' is exit 2 naming the key (the closed loop does not pass them to it:
+    they are monitored, held_by_mpc false)."""
+    from gtmms_casadi.errors import InputError
+    from gtmms_casadi.mill import MillModel
+    from ocp.closed_loop import mill_limits_of
+    from ocp.mpc import FeedRateMPC, MPCSettings
+
+    m = MillModel(sabc)
+    s = MPCSettings(mill_limits={"ball_mill": {"max_power_kw": 3660.0}}, max_filling=0.44)
+    with pytest.raises(InputError, match=r"mill_limits \['ball_mill'\]: the collocation "
+                                         r"controller \(controller 'ipopt'\)"):
+        FeedRateMPC(m, s)
+    sc = resolve_scenario(str(SCENARIO), sabc)
+    lim = mill_limits_of(m, sc, 4300.0, held=False)
+    assert lim["ball_mill"]["held_by_mpc"] is False and lim["sag"]["held_by_mpc"] is True
+    with pytest.raises(InputError, match=r"mill_limits\.ball_mill\.max_power_kw"):
+        MPCSettings(mill_limits={"ball_mill": {"max_power_kw": -1.0}})
