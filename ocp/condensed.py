@@ -159,6 +159,29 @@ QP_SOLVER_OPTIONS = {
 }
 
 
+def row_key(row) -> str:
+    """The slack key of a constraint row: its kind (ocp.mpc.CONSTRAINTS), or
+    "mill_power:<mill>" (kW) / "mill_filling:<mill>" (-) for another mill of a circuit."""
+    return row[0] if len(row) == 2 else f"{row[0]}:{row[2]}"
+
+
+def _constraint_row(row, r: int, outputs, mill_limits: dict) -> tuple:
+    """(limit index, output column, sign, slack unit, fixed limit) of constraint row ``row``
+    (number r): the own mill's and the product's rows index their limit in
+    ocp.mpc.CONSTRAINTS (the closed loop's bias applies); another mill's power (kW) or
+    filling, <= its ``mill_limits`` entry, is limit len(CONSTRAINTS) + r, fixed (no bias:
+    the other mills are not measured)."""
+    kind = row[0]
+    if kind in MILL_ROWS:
+        out, key, unit = MILL_ROWS[kind]
+        return (len(CONSTRAINTS) + r, outputs.index(f"{out}:{row[2]}"), 1.0, unit,
+                float(mill_limits[row[2]][key]))
+    i = CONSTRAINTS.index(kind)
+    column = {"filling": 0, "power": 1, "product": 2, "terminal": 3}[kind]
+    sign = {"filling": 1.0, "power": 1.0, "product": -1.0, "terminal": -1.0}[kind]
+    return i, column, sign, SLACK_UNIT[i], 0.0
+
+
 @dataclass
 class CondensedOptions:
     """How the condensed controller iterates (see the module docstring).
@@ -488,41 +511,19 @@ class CondensedMPC(SQPProblem):
 
     def _row_arrays(self, rows):
         """Per output row its sample, output column (of Prediction.y), sign over its slack
-        unit, slack unit, slack key (:meth:`row_key`) and limit index (of ocp.mpc.CONSTRAINTS;
-        a mill row r of a circuit: len(CONSTRAINTS) + r, its limit fixed in
-        ``_fixed_limits[r]``): :meth:`_violations` vectorised."""
-        column = {"filling": 0, "power": 1, "product": 2, "terminal": 3}
-        sgn = {"filling": 1.0, "power": 1.0, "product": -1.0, "terminal": -1.0}
-        nc, outputs = len(CONSTRAINTS), self.predictor.outputs
-        kinds, cols, signs, units = [], [], [], []
-        self._fixed_limits = np.zeros(len(rows))
-        for r, row in enumerate(rows):
-            kind = row[0]
-            if kind in MILL_ROWS:      # another mill's power (kW) or filling, <= its limit
-                out, key, unit = MILL_ROWS[kind]
-                kinds.append(nc + r)
-                cols.append(outputs.index(f"{out}:{row[2]}"))
-                signs.append(1.0)
-                units.append(unit)
-                self._fixed_limits[r] = float(self.settings.mill_limits[row[2]][key])
-            else:
-                kinds.append(CONSTRAINTS.index(kind))
-                cols.append(column[kind])
-                signs.append(sgn[kind])
-                units.append(SLACK_UNIT[kinds[-1]])
-        self._row_kind = kinds = np.array(kinds, dtype=int)
+        unit, slack unit, limit index (of ocp.mpc.CONSTRAINTS; a mill row r of a circuit:
+        len(CONSTRAINTS) + r, its limit in ``_fixed_limits[r]``) and the slack keys
+        (:func:`row_key`): :meth:`_violations` vectorised (:func:`_constraint_row`)."""
+        spec = [_constraint_row(row, r, self.predictor.outputs, self.settings.mill_limits)
+                for r, row in enumerate(rows)]
+        kinds, cols, signs, units, fixed = (np.array(a, dtype=float) for a in zip(*spec))
+        self._row_kind = kinds.astype(int)
         self._row_k = np.array([row[1] for row in rows], dtype=int)
-        self._row_o = np.array(cols, dtype=int)
-        self._row_unit = np.array(units, dtype=float)
-        self._row_sign = np.array(signs) / self._row_unit
-        self._terminal = np.flatnonzero(kinds == CONSTRAINTS.index("terminal"))
-        self.slack_keys = tuple(dict.fromkeys([*CONSTRAINTS, *map(self.row_key, rows)]))
-
-    @staticmethod
-    def row_key(row) -> str:
-        """The slack key of a constraint row: its kind (ocp.mpc.CONSTRAINTS), or
-        "mill_power:<mill>" (kW) / "mill_filling:<mill>" (-) for another mill of a circuit."""
-        return row[0] if len(row) == 2 else f"{row[0]}:{row[2]}"
+        self._row_o = cols.astype(int)
+        self._row_unit, self._fixed_limits = units, fixed
+        self._row_sign = signs / units
+        self._terminal = np.flatnonzero(self._row_kind == CONSTRAINTS.index("terminal"))
+        self.slack_keys = tuple(dict.fromkeys([*CONSTRAINTS, *map(row_key, rows)]))
 
     def _plan(self, V, ctx) -> np.ndarray:
         """The (N, 4) per-sample move plan (feed t/h, planned share, speed, water t/t) of the
@@ -993,7 +994,7 @@ class CondensedMPC(SQPProblem):
         slack = dict.fromkeys(self.slack_keys, 0.0)
         slack_max = dict.fromkeys(self.slack_keys, 0.0)
         for r, row in enumerate(self.rows):
-            key, unit = self.row_key(row), self._row_unit[r]
+            key, unit = row_key(row), self._row_unit[r]
             if row[1] == 0:
                 slack[key] = float(e[r] * unit)
             slack_max[key] = max(slack_max[key], float(e[r] * unit))

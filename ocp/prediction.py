@@ -79,6 +79,26 @@ def _inputs_with_defaults(m: MillModel, u):
     return u
 
 
+def _mill_outputs(m: MillModel, out: dict, names) -> list:
+    """Net power (kW) and filling (-) of each named mill of a circuit (its index in
+    ``m.mill_names``; the circuit's outputs ``mill_power_kw``, ``mill_filling``)."""
+    names = tuple(names)
+    if not names:
+        return []
+    mills = list(getattr(m, "mill_names", None) or [])
+    if not mills or "mill_power_kw" not in out:
+        raise InputError(f"extra_outputs {list(names)}: the model is not a circuit with "
+                         f"several mills")
+    extra = []
+    for name in names:
+        if name not in mills:
+            raise InputError(f"extra_outputs: {name!r} is not a mill of the circuit "
+                             f"{mills}")
+        j = mills.index(name)
+        extra += [out["mill_power_kw"][j], out["mill_filling"][j]]
+    return extra
+
+
 class HorizonPredictor:
     """Implicit-Euler horizon simulation of the lifted DAE with forward sensitivities in the
     moves (see the module docstring).  Built once per controller; :meth:`run` per call.
@@ -133,7 +153,7 @@ class HorizonPredictor:
                    else ca.SX(1.0))
         target = (m.passing_at(product, target_size_mm) if target_size_mm is not None
                   else passing)
-        extra = self._extra_outputs(m, out, extra_outputs)
+        extra = _mill_outputs(m, out, extra_outputs)
         y = ca.vertcat(filling, power, passing, ca.sum1(ca.sum2(out["product_tph"])),
                        ca.sum1(ca.sum2(out["holdup_t"])), target, *extra)
         #: the columns of y: OUTPUTS, then each extra mill's power and filling
@@ -143,26 +163,6 @@ class HorizonPredictor:
                                         [y, ca.densify(ca.jacobian(y, w)),
                                          ca.densify(ca.jacobian(y, v))]))
         self.stats = core.stats
-
-    @staticmethod
-    def _extra_outputs(m: MillModel, out: dict, names) -> list:
-        """Net power (kW) and filling (-) of each named mill of a circuit (its index in
-        ``m.mill_names``; the circuit's outputs ``mill_power_kw``, ``mill_filling``)."""
-        names = tuple(names)
-        if not names:
-            return []
-        mills = list(getattr(m, "mill_names", None) or [])
-        if not mills or "mill_power_kw" not in out:
-            raise InputError(f"extra_outputs {list(names)}: the model is not a circuit with "
-                             f"several mills")
-        extra = []
-        for name in names:
-            if name not in mills:
-                raise InputError(f"extra_outputs: {name!r} is not a mill of the circuit "
-                                 f"{mills}")
-            j = mills.index(name)
-            extra += [out["mill_power_kw"][j], out["mill_filling"][j]]
-        return extra
 
     # -------------------------------------------------------------- one implicit step
     def solve_step(self, w0, xp, v, lu0=None):
