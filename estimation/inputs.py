@@ -52,7 +52,9 @@ def model_inputs(model: MillModel, feed_tph, share, component: str, *, water_rat
     blend = share_blend(model, component, share)
     if isinstance(feed_tph, (ca.SX, ca.MX)) or isinstance(share, (ca.SX, ca.MX)):
         kind = ca.MX if isinstance(feed_tph, ca.MX) or isinstance(share, ca.MX) else ca.SX
-        u = kind.zeros(L.size)
+        # the blocks not set here take the layout's defaults (a circuit's other mills'
+        # speeds, as the numeric branch's pack does), not zero
+        u = kind(ca.DM(L.pack()))
         u[L.slice("feed_rate")] = feed_tph
         u[L.slice("blend")] = blend
         u[L.slice("water")] = water_ratio * feed_tph

@@ -214,3 +214,24 @@ def test_the_ipopt_controller_refuses_other_mills_limits(sabc):
     assert lim["ball_mill"]["held_by_mpc"] is False and lim["sag"]["held_by_mpc"] is True
     with pytest.raises(InputError, match=r"mill_limits\.ball_mill\.max_power_kw"):
         MPCSettings(mill_limits={"ball_mill": {"max_power_kw": -1.0}})
+
+
+def test_symbolic_model_inputs_keep_the_other_mills_speeds():
+    """estimation.inputs.model_inputs gives the same u symbolically as numerically: the
+    other mills' speeds at their definitions' values, not 0 (the EKF and the collocation
+    MPC built their models of the ball mill at speed 0)."""
+    import casadi as ca
+    import numpy as np
+
+    from estimation.inputs import model_inputs
+    from gtmms_casadi.config import load_config
+    from gtmms_casadi.mill import MillModel
+
+    model = MillModel(load_config("examples/sabc_circuit.toml"))
+    F = ca.SX.sym("F")
+    sym = ca.Function("u", [F], [model_inputs(model, F, 0.14, "silicate", water_ratio=0.22,
+                                               speed=0.75)])
+    numeric = model_inputs(model, 450.0, 0.14, "silicate", water_ratio=0.22, speed=0.75)
+    assert np.allclose(np.array(sym(450.0).full()).ravel(), numeric, rtol=0, atol=1e-12)
+    speeds = model.layout.inputs.get(numeric, "unit_speed")
+    assert np.all(np.asarray(speeds) > 0)
