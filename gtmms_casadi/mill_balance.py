@@ -144,11 +144,30 @@ class MillBalance:
                                  br["big_lambda"], checked=False)
         else:
             s = ca.SX(ca.DM(br["rates_per_h"]))
-        b = self.appearance[self.components[ci]].matrix(sizes, energy,
-                                                        rule=self.config.matrix_rule)
+        b = self._breakage_matrix(ci, energy)
         if isinstance(b, np.ndarray):
             b = ca.SX(ca.DM(b))
         return s, b
+
+    def _breakage_matrix(self, ci, energy):
+        """The breakage matrix of component ci at the specific energies ``energy`` (kWh/t per
+        parent class): built once per component as a CasADi Function of the energies (and
+        of the appearance's own parameter symbols) and called per segment, where building
+        the n x n expression again in Python for each segment cost ~0.16 s (12 times on
+        the SABC circuit's SAG mill); the call gives the same expression."""
+        appearance = self.appearance[self.components[ci]]
+        if not isinstance(energy, (ca.SX, ca.MX)):
+            return appearance.matrix(self.sizes, energy, rule=self.config.matrix_rule)
+        cache = self.__dict__.setdefault("_breakage_matrix_fns", {})
+        if ci not in cache:
+            e_sym = ca.SX.sym(f"energy_{ci}", energy.numel())
+            b = appearance.matrix(self.sizes, e_sym, rule=self.config.matrix_rule)
+            b = b if isinstance(b, ca.SX) else ca.SX(ca.DM(b))
+            free = [v for v in ca.symvar(b) if not ca.depends_on(v, e_sym)]
+            fn = ca.Function(f"breakage_matrix_{ci}", [e_sym, *free], [b])
+            cache[ci] = (fn, free)
+        fn, free = cache[ci]
+        return fn(energy, *free)
 
     def _passage_rate(self, agg, k, internal_rate):
         """Rate (1/h) at which each class leaves segment k (to the next one, or discharged)."""

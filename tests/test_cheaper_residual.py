@@ -148,3 +148,38 @@ def test_chain_rule_jacobian_equals_ad(path, ratio, lkab):
             assert np.all(np.isfinite(b))
             row = np.abs(a).max(axis=1, keepdims=True)
             assert np.all(np.abs(b - a) <= 1e-12 * row)
+
+
+@pytest.mark.parametrize("config", ["examples/ball_mill_cyclone.toml",
+                                    "examples/lkab_ka2_blend.toml"])
+def test_the_breakage_matrix_built_once_per_component_gives_the_same_model(config, monkeypatch):
+    """The breakage matrix is a CasADi Function of the energies built once per component and
+    called per segment (MillBalance._breakage_matrix): the residual and Jacobian are the
+    ones of the matrix built anew per segment (to rounding: 1e-13 of each row's largest
+    entry; the same sparsity)."""
+    import gtmms_casadi.mill_balance as mb
+    from gtmms_casadi.config import load_config
+    from gtmms_casadi.mill import MillModel
+
+    def per_segment(self, ci, energy):
+        return self.appearance[self.components[ci]].matrix(self.sizes, energy,
+                                                           rule=self.config.matrix_rule)
+
+    cfg = load_config(config)
+    once = MillModel(cfg)
+    assert once.mill._breakage_matrix_fns                  # the Functions were used
+    monkeypatch.setattr(mb.MillBalance, "_breakage_matrix", per_segment)
+    anew = MillModel(cfg)
+    from gtmms_casadi.steady_state import SteadyStateSolver
+
+    ss = SteadyStateSolver(once).solve()
+    rng = np.random.default_rng(3)
+    x = ss.x * (1.0 + 0.2 * rng.uniform(-1.0, 1.0, ss.x.size))
+    u, p = ss.u, ss.p
+    z = np.array(once.aggregates(x, u, p).full()).ravel()
+    for a, b in zip(once.dae(x, z, u, p) + once.dae_jacobian(x, z, u, p),
+                    anew.dae(x, z, u, p) + anew.dae_jacobian(x, z, u, p)):
+        assert a.sparsity() == b.sparsity()
+        a, b = np.array(a.full()), np.array(b.full())
+        scale = np.maximum(np.max(np.abs(b), axis=1, keepdims=True), 1e-300)
+        assert np.max(np.abs(a - b) / scale) <= 1e-13
