@@ -99,10 +99,22 @@ def test_the_plant_killed_and_restarted_is_reconnected_to_without_a_crash(tmp_pa
     db = sqlite3.connect(hist)
     events = db.execute("SELECT kind, message FROM events ORDER BY id").fetchall()
     kinds = [k for k, _ in events]
-    assert kinds[0] == "connected" and "lost" in kinds and "clock" in kinds, events
+    assert kinds[0] == "connected" and "lost" in kinds, events
     assert kinds.index("connected", 1) > kinds.index("lost"), events
     t_re = db.execute("SELECT wall_time FROM events WHERE kind = 'connected' ORDER BY id "
                       "DESC").fetchone()[0]
+    # the restarted plant counts its samples from 0: the client says its clock went back
+    # when it reads a sample number below the last one it saw (if the new plant had already
+    # run past it by the reconnection, there is no backward step to report)
+    t_lost = db.execute("SELECT wall_time FROM events WHERE kind = 'lost'").fetchone()[0]
+    last_before = db.execute("SELECT MAX(sample) FROM samples WHERE wall_time < ?",
+                             (t_lost,)).fetchone()[0]
+    first_after = db.execute("SELECT MIN(sample) FROM samples WHERE wall_time > ?",
+                             (t_re,)).fetchone()[0]
+    if first_after < last_before:
+        assert "clock" in kinds, (last_before, first_after, events)
+    elif first_after > last_before + 1:      # (the row of the sample in flight may be lost)
+        assert "clock" not in kinds, (last_before, first_after, events)
     after = db.execute("SELECT written, power_kw_source_ts, weight_t_source_ts, "
                        "p80_mm_source_ts FROM samples WHERE wall_time > ?", (t_re,)).fetchall()
     assert after and any(r[0] for r in after), (after, events)
