@@ -174,7 +174,11 @@ class FlowsheetGraph:
 
 # ------------------------------------------------------------------ parsing
 
-def _units(t: _Table, sizes: SizeClasses, context=None) -> dict[str, UnitNode]:
+def _units(t: _Table, sizes: SizeClasses, context=None,
+           classified: set | None = None) -> dict[str, UnitNode]:
+    """The units by name; the names of the mills marked ``feed_classified = true`` are added
+    to ``classified``."""
+    classified = set() if classified is None else classified
     if not t.data:
         raise ConfigError(t.path, "at least one unit is needed ([flowsheet.units.<name>] "
                                   "with a kind)")
@@ -191,6 +195,10 @@ def _units(t: _Table, sizes: SizeClasses, context=None) -> dict[str, UnitNode]:
             raise ConfigError(ut.key("kind"), f"unknown unit kind {kind!r} of unit {name!r}; "
                                               f"the kinds are {sorted(KINDS)}")
         spec = KINDS[kind]
+        if kind in CLASSIFIED_FEED_KINDS and ut.boolean("feed_classified", False):
+            # the circuit says this mill is fed through a classifier (a ball mill in closed
+            # circuit with its cyclones): checked against the streams by _check_classified
+            classified.add(name)
         parameters = spec.parse(ut, sizes, context) if spec.takes_context else \
             spec.parse(ut, sizes)
         ut.finish()
@@ -523,6 +531,39 @@ def _check_water_way_out(units: dict[str, UnitNode], streams: dict[str, StreamEd
                                           f"product")
 
 
+#: Unit kinds that may say ``feed_classified = true`` (mills).
+CLASSIFIED_FEED_KINDS = ("gtmms_mill", "ball_mill_perfect_mixing")
+
+
+def _check_classified(units: dict[str, UnitNode], streams: dict[str, StreamEdge],
+                      classified: set) -> None:
+    """A mill marked ``feed_classified = true`` takes no stream straight from another mill
+    (through mixers and splitters, which classify nothing): its feed must pass a classifier
+    (screen, cyclone) or come from outside the mills."""
+    def mill_upstream(unit, seen):
+        for s in streams.values():
+            if s.is_feed or s.target is None or s.target.unit != unit:
+                continue
+            src = s.source.unit
+            if units[src].kind in CLASSIFIED_FEED_KINDS:
+                return s.name, src
+            if units[src].kind in ("mixer", "splitter") and src not in seen:
+                found = mill_upstream(src, seen | {src})
+                if found:
+                    return found
+        return None
+
+    for name in sorted(classified):
+        found = mill_upstream(name, {name})
+        if found:
+            stream, src = found
+            raise ConfigError(f"{units[name].key}.feed_classified",
+                              f"unit {name!r} is fed through a classifier, but stream "
+                              f"{stream!r} brings it mill {src!r}'s discharge with no "
+                              f"classifier between (put a screen or cyclones on that stream, "
+                              f"or drop feed_classified)")
+
+
 def _analyse(units: dict[str, UnitNode], streams: dict[str, StreamEdge], path: str):
     nodes = list(units)
     edges = _edges(units, streams)
@@ -615,7 +656,8 @@ def parse_flowsheet(section: dict, sizes: SizeClasses, source: str = "<dict>",
     ft = _Table(section, path)
     name = ft.string("name", Path(source).stem)
     context = SimpleNamespace(source=source, read_mill=read_mill, load_mill=load_mill)
-    units = _units(ft.table("units", required=True), sizes, context)
+    classified: set = set()
+    units = _units(ft.table("units", required=True), sizes, context, classified)
     streams = _streams(ft.raw("streams"), ft.key("streams"), units)
     circulating = ft.raw("circulating", [])
     if not isinstance(circulating, list) or not all(isinstance(c, str) for c in circulating):
@@ -628,6 +670,7 @@ def parse_flowsheet(section: dict, sizes: SizeClasses, source: str = "<dict>",
                                                      f"its streams are {list(streams)}")
     ft.finish()
     _check_ports(units, streams)
+    _check_classified(units, streams, classified)
     recycles, order = _analyse(units, streams, path)
     _check_water_way_out(units, streams)
     return FlowsheetGraph(name=name, source=source, sizes=sizes, units=units, streams=streams,
