@@ -57,7 +57,31 @@ VARIANTS = {
     "p80-bias": {"ekf_p80_bias_noise": 0.05},
     # the scenario's controller with less hold-up process noise in the EKF
     "ekf-state-0.02": {"ekf_state_noise": 0.02},
+    # the covariance rule on the EKF's filtered P_k|k (the rule before session 9)
+    "filtered": {"backoff_covariance": "filtered", "robust_offsets_rule": "fixed"},
+    # the covariance rule on the one-sample-ahead P_k+1|k, the tree's offsets fixed
+    "predicted": {"backoff_covariance": "predicted", "robust_offsets_rule": "fixed"},
+    # the tree sized by the EKF (+-z sigma of share and hardness), the rule on P_k|k
+    "spread": {"backoff_covariance": "filtered", "robust_offsets_rule": "covariance"},
+    # both from the one-sample-ahead prediction
+    "predicted-spread": {"backoff_covariance": "predicted",
+                         "robust_offsets_rule": "covariance"},
 }
+
+#: Trends summarised per MPC run in the JSON (median over the samples after the first).
+SUMMARY_TRENDS = ("backoff_filling", "backoff_passing", "tree_share_spread",
+                  "tree_hardness_spread")
+
+
+def _trend_summary(tr: dict) -> dict:
+    """Medians (after the first sample) of the covariance rule's tightening (filling,
+    passing) and of the tree's spread (share, relative hardness)."""
+    out = {}
+    for k in SUMMARY_TRENDS:
+        v = np.asarray(tr.get(k, [])[1:], dtype=float)
+        v = v[np.isfinite(v)]
+        out[f"median_{k}"] = float(np.median(v)) if v.size else None
+    return out
 
 
 def _seed_line(seed, wall, metrics) -> str:
@@ -122,7 +146,8 @@ def main(argv=None) -> int:
             metrics.update(run_study(plant, sc, controllers=baselines)["metrics"])
         for v in variants:
             st = run_study(plant, sc.with_(**VARIANTS[v]), controllers=("mpc",))
-            metrics[f"MPC+EKF [{v}]"] = st["metrics"]["MPC+EKF"]
+            metrics[f"MPC+EKF [{v}]"] = {**st["metrics"]["MPC+EKF"],
+                                         **_trend_summary(st["trends"]["MPC+EKF"])}
         for name, m in metrics.items():
             rows.setdefault(name, []).append({"seed": seed, **m})
         print(_seed_line(seed, time.perf_counter() - t0, metrics), flush=True)

@@ -120,9 +120,11 @@ def _check_estimator_keys(sc: Scenario, estimator: str) -> None:
     (before anything is built, naming the keys)."""
     if estimator != "ekf" and (sc.ekf_hardness_noise > 0 or sc.backoff_rule == "covariance"
                                or sc.ekf_p80_bias_noise > 0
+                               or sc.robust_offsets_rule == "covariance"
                                or sc.controller_calibration != "none"):
         raise InputError("scenario.ekf_hardness_noise / scenario.ekf_p80_bias_noise / "
-                         "scenario.backoff_rule 'covariance' / scenario.controller_calibration:"
+                         "scenario.backoff_rule 'covariance' / scenario.robust_offsets_rule "
+                         "'covariance' / scenario.controller_calibration:"
                          " the hardness state, the P80 bias state, the covariance back-off "
                          "and the calibrated controller model need the EKF "
                          f"(--estimator ekf), got estimator {estimator!r}")
@@ -386,7 +388,7 @@ class ClosedLoop:
                                   sc.share_start)
             mpc.reset()
             self._d_filtered = self._bias = None
-            self._sigma_fn, self._last_backoff = {}, None
+            self._sigma_fn, self._last_backoff, self._last_spread = {}, None, None
         else:
             pi = self.tune_pi(pi_backoff)
         name = f"MPC+{estimator.upper()}" if controller == "mpc" else "PI"
@@ -441,6 +443,10 @@ class ClosedLoop:
                 bo = getattr(self, "_last_backoff", None) if mpc is not None else None
                 tr["backoff_filling"].append(bo[0] if bo else np.nan)
                 tr["backoff_passing"].append(bo[1] if bo else np.nan)
+                # robust_offsets_rule "covariance": the tree's spread in force
+                sp = getattr(self, "_last_spread", None) if mpc is not None else None
+                tr["tree_share_spread"].append(sp[0] if sp else np.nan)
+                tr["tree_hardness_spread"].append(sp[1] if sp else np.nan)
                 tr["filling_hat"].append(self._filling_estimate(mpc, est, feed, planned, speed,
                                                                 water))
                 tr["speed"].append(float(speed))
@@ -606,17 +612,31 @@ class ClosedLoop:
         u = self._u(feed, float(np.clip(planned + est.d, 0.0, 1.0)), cm, speed, water)
         return float(cm.evaluate_outputs(est.x, u, p)["filling"])
 
-    def _covariance_backoff(self, mpc, est, applied) -> np.ndarray:
+    def _rule_covariance(self, est, applied) -> np.ndarray:
+        """The covariance the rules read: the EKF's filtered P_k|k, or with
+        ``backoff_covariance = "predicted"`` the one-sample-ahead P_k+1|k = Phi P Phi^T + Q
+        (:meth:`ExtendedKalmanFilter.predicted_covariance` at the inputs in force): the
+        move chosen now first acts on the plant's state at the next sample, whose spread
+        about the prediction is that one (the share and hardness random walks and the
+        hold-ups' process noise over a sample added to the estimate's)."""
+        if self.sc.backoff_covariance == "predicted":
+            feed, planned, _, _ = applied
+            return est.predicted_covariance(feed, planned)
+        return est.P
+
+    def _covariance_backoff(self, mpc, est, applied, P=None) -> np.ndarray:
         """The covariance rule's tightening of the limits (``backoff_rule = "covariance"``),
         as output biases (filling, power kW, passing): z = ``backoff_sigmas`` standard
         deviations of the filling and of the product passing at the P80 limit's size,
-        sigma^2 = g P g^T with P the EKF's covariance of (hold-ups, share[, hardness]) and
-        g the outputs' gradient there (CasADi AD of the controller model's outputs at the
-        estimate).  The rule of a chance constraint P(y <= limit) >= Phi(z) under the
-        linearised, Gaussian estimate (e.g. z = 2: 97.7 %); nothing in it is tuned per run.
-        The tightening is recorded (``log.backoffs``)."""
+        sigma^2 = g P g^T with P the EKF's covariance of (hold-ups, share[, hardness])
+        (:meth:`_rule_covariance`, unless given) and g the outputs' gradient there (CasADi
+        AD of the controller model's outputs at the estimate).  The rule of a chance
+        constraint P(y <= limit) >= Phi(z) under the linearised, Gaussian estimate (e.g.
+        z = 2: 97.7 %, one-sided); nothing in it is tuned per run.  The tightening is
+        recorded (``log.backoffs``)."""
         _, G = self._outputs_at_estimate(mpc, est, applied)
-        sd = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", G, est.P, G), 0.0))
+        P = self._rule_covariance(est, applied) if P is None else P
+        sd = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", G, P, G), 0.0))
         z = self.sc.backoff_sigmas
         self._last_backoff = (float(z * sd[0]), float(z * sd[1]))
         return np.array([z * sd[0], 0.0, -z * sd[1]])
@@ -702,9 +722,13 @@ class ClosedLoop:
             # corrected by it (offset-free in the measured P80)
             pb = np.array([0.0, 0.0, self._p80_bias_passing(mpc, est, applied)])
             bias = pb if bias is None else bias + pb
+        P = (self._rule_covariance(est, applied) if sc.backoff_rule == "covariance"
+             or sc.robust_offsets_rule == "covariance" else None)
         if sc.backoff_rule == "covariance":
-            tight = self._covariance_backoff(mpc, est, applied)
+            tight = self._covariance_backoff(mpc, est, applied, P)
             bias = tight if bias is None else bias + tight
+        if sc.robust_offsets_rule == "covariance":
+            self._spread_tree(mpc, est, P)
         extra = ({"hardness": est.hardness}
                  if getattr(est, "estimates_hardness", False)
                  or sc.controller_calibration != "none" else {})
@@ -728,6 +752,20 @@ class ClosedLoop:
         moves = r.moves or {}
         return ((r.feed_tph, planned, moves.get("speed", speed), moves.get("water", water)),
                 r.soft_violation, f"MPC {r.solve_s:.2f} s")
+
+    def _spread_tree(self, mpc, est, P):
+        """``robust_offsets_rule = "covariance"``: the tree's share offsets +-z sigma_d and
+        its relative hardness offsets +-z sigma_h / h (z = ``backoff_sigmas``; sigma from P,
+        :meth:`_rule_covariance`: with "predicted", at least what the random walks add in
+        one sample, q sqrt(T)), so the branches span the estimate's own spread of the two
+        unmeasured disturbances instead of fixed numbers.  Recorded as trends."""
+        z, n = self.sc.backoff_sigmas, est.x.size
+        sd_share = float(np.sqrt(max(P[n, n], 0.0)))
+        sd_h = (float(np.sqrt(max(P[n + 1, n + 1], 0.0))) / est.hardness
+                if getattr(est, "estimates_hardness", False) else 0.0)
+        spread = (min(z * sd_share, 1.0), min(z * sd_h, 0.5))
+        mpc.spread_offsets(*spread)
+        self._last_spread = spread
 
     def _plant_step(self, x, u, t, name, p=None):
         """The plant over one sample at inputs u and parameters p (the true hardness at the
@@ -804,7 +842,8 @@ def step_counts(steps: list) -> dict:
 TREND_KEYS = ("t_h", "feed_tph", "share", "share_lower", "filling", "power_kw", "weight_t",
               "p80_mm", "weight_meas_t", "power_meas_kw", "p80_meas_mm", "d_hat", "share_hat",
               "soft_violation", "speed", "water", "share_used", "hardness", "hardness_hat",
-              "backoff_filling", "backoff_passing", "filling_hat")
+              "backoff_filling", "backoff_passing", "filling_hat", "tree_share_spread",
+              "tree_hardness_spread")
 
 
 def _record(tr, t, feed, share, lower, truth, y_meas, est, planned):

@@ -124,6 +124,8 @@ class MultiStageMPC(SQPProblem):
             raise InputError(f"weights: {S} non-negative numbers summing to 1, got {weights}")
         self.offsets = np.array([b[0] for b in self.branches])
         self.hardness_offsets = np.array([b[1] for b in self.branches])
+        # the tree's corners, for a tree resized each sample (spread_offsets)
+        self._offset_signs = (np.sign(self.offsets), np.sign(self.hardness_offsets))
         self.weights, self.S = w, S
         self.nominal = self.branches.index((0.0, 0.0))
         nq, nV = base.nq, base.nV
@@ -160,6 +162,19 @@ class MultiStageMPC(SQPProblem):
             pr = b.make_predictor(with_hardness(b.p, self.hardness_index, key))
             self._predictors[key] = pr
         return pr
+
+    def spread_offsets(self, share_spread: float, hardness_spread: float):
+        """Resize the tree from now on: every branch's share offset becomes sign(its offset
+        as built) x ``share_spread`` (fraction) and its relative hardness offset sign(...) x
+        ``hardness_spread``, so the tree keeps its corners and their sizes follow the
+        estimate's spread (``robust_offsets_rule = "covariance"``: z standard deviations of
+        the EKF's one-sample-ahead share and relative hardness).  The nominal branch stays
+        (0, 0); the warm start (the scenarios' last moves) is kept."""
+        check.in_range(float(share_spread), "share_spread", 0.0, 1.0)
+        check.in_range(float(hardness_spread), "hardness_spread", 0.0, 0.5)
+        signs = self._offset_signs
+        self.offsets = signs[0] * float(share_spread)
+        self.hardness_offsets = signs[1] * float(hardness_spread)
 
     def branch_factor(self, s: int) -> float:
         """The hardness factor branch s predicts with: the estimate x (1 + its offset)."""

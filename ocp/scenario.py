@@ -116,6 +116,13 @@ class Scenario:
                                           # backoff_sigmas standard deviations of the
                                           # estimate's filling and passing (EKF covariance)
     backoff_sigmas: float = 2.0           # z of the covariance rule
+    backoff_covariance: str = "filtered"  # the covariance rule's P: "filtered" (P_k|k) or
+                                          # "predicted" (P_k+1|k, one sample ahead: where
+                                          # the move chosen now first acts)
+    robust_offsets_rule: str = "fixed"    # "fixed": the tree's offsets as given; "covariance":
+                                          # +-backoff_sigmas standard deviations of the EKF's
+                                          # one-sample-ahead share and hardness (the given
+                                          # offsets' signs set which corners)
     ekf_hardness_noise: float = 0.0       # EKF random-walk intensity of the hardness factor
                                           # (1/sqrt(h)); 0: the EKF does not estimate it
     ekf_state_noise: float = 0.05         # EKF process noise of each hold-up (fraction of its
@@ -334,6 +341,8 @@ SCHEMA = {
     "robust_tree": Key("string", choices=("product", "paired")),
     "backoff_rule": Key("string", choices=("fixed", "covariance")),
     "backoff_sigmas": _n("standard deviations", 0.0),
+    "backoff_covariance": Key("string", choices=("filtered", "predicted")),
+    "robust_offsets_rule": Key("string", choices=("fixed", "covariance")),
     "ekf_hardness_noise": _n("1/sqrt(h)", 0.0),
     "ekf_state_noise": _n("fraction of the hold-up per sqrt(h)", 0.0),
     "controller_calibration": Key("string", choices=("none", "weight")),
@@ -505,6 +514,23 @@ def _check_lists(v: dict, name) -> None:
     _check_hardness(v, name)
 
 
+def _check_offsets_rule(v: dict, name, shares, offs) -> None:
+    """``robust_offsets_rule = "covariance"`` sizes the tree from the EKF's standard
+    deviations: it needs a tree, and hardness branches need the EKF's hardness state."""
+    if v.get("robust_offsets_rule", "fixed") != "covariance":
+        return
+    if not (shares or offs):
+        raise _bad(name("robust_offsets_rule"), "'covariance' sizes a scenario tree's "
+                                                "offsets: give robust_share_offsets or "
+                                                "robust_hardness_offsets")
+    if any(float(d) != 0.0 for d in offs) and not v.get("ekf_hardness_noise", 0.0) > 0:
+        raise _bad(name("robust_offsets_rule"), "'covariance' with hardness branches needs "
+                                                "the EKF's hardness state "
+                                                f"({name('ekf_hardness_noise')} > 0, "
+                                                f"1/sqrt(h)), got "
+                                                f"{v.get('ekf_hardness_noise', 0.0)!r}")
+
+
 def _check_hardness(v: dict, name) -> None:
     """``hardness_profile``: [t_h, factor] points, t >= 0 h non-decreasing, factor in
     :data:`HARDNESS_RANGE`; ``hardness_components``: strings (the plant checks the names);
@@ -539,6 +565,7 @@ def _check_hardness(v: dict, name) -> None:
                                                                    f"factor), got "
                                                                    f"{_describe(d)}")
     shares = v.get("robust_share_offsets") or ()
+    _check_offsets_rule(v, name, shares, offs or ())
     if (offs or shares) and v.get("robust_tree", "product") == "paired":
         offs = offs or ()
         if len(shares) != len(offs):
