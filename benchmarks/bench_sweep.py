@@ -12,7 +12,9 @@ reported.  Chunks and warm starts are the sweep's own (:mod:`gtmms_casadi.sweep.
 :func:`gtmms_casadi.sweep.runner.run_chunk`).
 
 ``--methods``: only the scenarios per second of one process with the steady state by Newton
-(the default) and by IPOPT alone (``method="ipopt"``), alternately, rows counted by status.
+(the default), by IPOPT alone (``method="ipopt"``) and by the IPOPT path before issue 24
+(its NLP Jacobian by CasADi's AD: the baseline of the issue's 3x), alternately, rows counted
+by status.
 
 Also measured: the per-scenario cost in-process (``run_chunk`` without Dask) and of a single
 warm-started steady-state solve (from the neighbour's solution, median), so the Dask
@@ -107,11 +109,34 @@ def _in_process(ctx, tasks) -> tuple[float, float]:
     return per_scenario, statistics.median(warm) if warm else float("nan")
 
 
+class _BaselineIpopt:
+    """Factory of the baseline of issue 24's sweep target: the IPOPT path as the issue found
+    it, with the NLP's constraint Jacobian left to CasADi (forward sweeps through the
+    residual's call, ~7 ms on LKAB) instead of the structured one that
+    :meth:`SteadyStateSolver._nlpsol` now hands to IPOPT (~2 ms); the same NLP, options and
+    iterates otherwise."""
+
+    @staticmethod
+    def build(model):
+        import casadi as ca
+
+        from gtmms_casadi.steady_state import SteadyStateSolver
+
+        class BaselineIpopt(SteadyStateSolver):
+            def _nlpsol(self, name, options):
+                self._nlp = self._nlp or self._build_nlp()
+                return ca.nlpsol(name, "ipopt", self._nlp[0], options)
+
+        return BaselineIpopt(model, method="ipopt")
+
+
 def _methods_in_process(ctx, tasks, repeats: int) -> None:
     """Scenarios per second of one process (one worker, no Dask) with the steady state by
-    Newton (the default path of SteadyStateSolver, what the sweep builds) and by IPOPT alone
-    (method="ipopt", the path before issue 24), alternately; the scenarios without a steady
-    state counted for each (the same rows, the same statuses)."""
+    Newton (the default path of SteadyStateSolver, what the sweep builds), by IPOPT alone
+    (method="ipopt": today's IPOPT path) and by the IPOPT path before issue 24
+    (:class:`_BaselineIpopt`), alternately; the scenarios without a steady state counted for
+    each (the same rows, the same statuses).  The ratio of issue 24's target is Newton
+    against that baseline."""
     from collections import Counter
 
     from gtmms_casadi.steady_state import SteadyStateSolver
@@ -124,12 +149,14 @@ def _methods_in_process(ctx, tasks, repeats: int) -> None:
     runner.CACHE_SIZE = max(runner.CACHE_SIZE, 1000)
     for ids, values, coords in tasks:      # every engine built before the clock starts
         run_chunk(ctx, ids, values, coords)
-    solvers = {key: {"newton": e.solver, "ipopt": SteadyStateSolver(e.model, method="ipopt")}
+    names = ("newton", "ipopt", "baseline ipopt")
+    solvers = {key: {"newton": e.solver, "ipopt": SteadyStateSolver(e.model, method="ipopt"),
+                     "baseline ipopt": _BaselineIpopt.build(e.model)}
                for key, e in _ENGINES.items()}
     n = sum(len(ids) for ids, _, _ in tasks)
-    walls, cpus, statuses = {"newton": [], "ipopt": []}, {"newton": [], "ipopt": []}, {}
+    walls, cpus, statuses = {k: [] for k in names}, {k: [] for k in names}, {}
     for _ in range(repeats):
-        for name in ("newton", "ipopt"):
+        for name in names:
             for key, e in _ENGINES.items():
                 e.solver = solvers[key][name]
             t0, c0 = time.perf_counter(), time.process_time()
@@ -139,14 +166,15 @@ def _methods_in_process(ctx, tasks, repeats: int) -> None:
             statuses[name] = Counter(r["status"] for r in rows)
     for key, e in _ENGINES.items():
         e.solver = solvers[key]["newton"]
-    for name in ("newton", "ipopt"):
+    for name in names:
         print(f"  in-process, steady state by {name}: {n / statistics.median(walls[name]):.2f} "
               f"scenarios/s wall, {n / statistics.median(cpus[name]):.2f} per CPU s (runs: "
               f"{', '.join(f'{w:.2f} s' for w in walls[name])}); rows by status: "
               f"{dict(statuses[name])}")
-    print(f"RATIO scenarios/s per worker, newton / ipopt: wall "
-          f"{statistics.median(walls['ipopt']) / statistics.median(walls['newton']):.2f}x, CPU "
-          f"{statistics.median(cpus['ipopt']) / statistics.median(cpus['newton']):.2f}x")
+    for base in ("baseline ipopt", "ipopt"):
+        print(f"RATIO scenarios/s per worker, newton / {base}: wall "
+              f"{statistics.median(walls[base]) / statistics.median(walls['newton']):.2f}x, CPU "
+              f"{statistics.median(cpus[base]) / statistics.median(cpus['newton']):.2f}x")
 
 
 def main(argv=None) -> int:
@@ -161,7 +189,8 @@ def main(argv=None) -> int:
                     help="scenarios per task (default: what gtmms sweep chooses for 2 workers)")
     ap.add_argument("--methods", action="store_true",
                     help="only the in-process comparison of the steady state by Newton (the "
-                         "default) and by IPOPT alone, alternately (no Dask)")
+                         "default), by IPOPT alone and by the IPOPT path before issue 24, "
+                         "alternately (no Dask)")
     args = ap.parse_args(argv)
 
     from distributed import Client, LocalCluster

@@ -428,9 +428,14 @@ class SteadyStateSolver(SteadyStateGuess, SteadyStateDiagnosis):
             self.solver  # noqa: B018 - built now, as the IPOPT path always did
         self.build_s = time.perf_counter() - t0
 
-    def _build_nlp(self) -> dict:
+    def _build_nlp(self) -> tuple[dict, ca.Function]:
         """The feasibility NLP of the IPOPT path (module docstring): the scaled residual,
-        the filling row of this mill and of the circuit's other GTMMS mills."""
+        the filling row of this mill and of the circuit's other GTMMS mills; and its
+        constraint Jacobian ``nlp_jac_g`` from the model's structured Jacobian
+        (:class:`~gtmms_casadi.steady_newton.LiftedSystem`), handed to IPOPT through
+        nlpsol's function cache.  CasADi's own Jacobian of the NLP differentiates the
+        residual's call by forward sweeps (the residual's custom Jacobian is not used
+        there): 7 ms a Jacobian on LKAB against 1.9 ms, the same numbers to 1e-13."""
         model, L, nx, nz = self.model, self.model.layout, self.nx, self.nz
         w_hat = ca.MX.sym("w", nx + nz)
         scale = ca.MX.sym("scale", nx + nz)
@@ -442,20 +447,32 @@ class SteadyStateSolver(SteadyStateGuess, SteadyStateDiagnosis):
         # keep the charge inside the power model's domain: solids volume <= its value at
         # MAX_FILLING (a steady state beyond it is an overloaded mill, reported as failure)
         _, filling = model.lifted_power_and_filling(w[nx:])
-        g = ca.vertcat(g, filling / MAX_FILLING)
+        caps = [filling / MAX_FILLING]
         for j in self._capped_units:
             unit = model.mill_units[j]
             block = w[nx:][L.lifted.slice(f"unit:{unit.name}")]
-            g = ca.vertcat(g, unit.model.lifted_power_and_filling(block)[1] / MAX_FILLING)
-        return {"x": w_hat, "p": ca.vertcat(u, p, scale), "f": 0, "g": g}
+            caps.append(unit.model.lifted_power_and_filling(block)[1] / MAX_FILLING)
+        caps = ca.vertcat(*caps)
+        jac_g = ca.vertcat(ca.diag(1.0 / scale) @ self.system.jacobian(w, u, p) @ ca.diag(scale),
+                           ca.jacobian(caps, w_hat))
+        g = ca.vertcat(g, caps)
+        par = ca.vertcat(u, p, scale)
+        nlp_jac_g = ca.Function("nlp_jac_g", [w_hat, par], [g, jac_g], ["x", "p"],
+                                ["g", "jac_g_x"])
+        return {"x": w_hat, "p": par, "f": 0, "g": g}, nlp_jac_g
+
+    def _nlpsol(self, name: str, options: dict):
+        """IPOPT on the steady-state NLP with its structured constraint Jacobian."""
+        self._nlp = self._nlp or self._build_nlp()
+        nlp, jac_g = self._nlp
+        return ca.nlpsol(name, "ipopt", nlp, {**options, "cache": {"nlp_jac_g": jac_g}})
 
     @property
     def solver(self):
         """IPOPT's solver of the steady-state NLP, built on first use."""
         if self._solver is None:
             t1 = time.perf_counter()
-            self._nlp = self._nlp or self._build_nlp()
-            self._solver = ca.nlpsol("steady_state", "ipopt", self._nlp, self.options)
+            self._solver = self._nlpsol("steady_state", self.options)
             self.nlpsol_build_s = time.perf_counter() - t1
         return self._solver
 
@@ -679,9 +696,8 @@ class SteadyStateSolver(SteadyStateGuess, SteadyStateDiagnosis):
         """The same NLP with few iterations and a wall-time limit (DIAGNOSIS_IPOPT_OPTIONS),
         for the extra solves that explain a failure; built on first use (a few ms)."""
         if self._quick_solver is None:
-            self._nlp = self._nlp or self._build_nlp()
-            self._quick_solver = ca.nlpsol("steady_state_diagnosis", "ipopt", self._nlp,
-                                           {**self.options, **DIAGNOSIS_IPOPT_OPTIONS})
+            self._quick_solver = self._nlpsol("steady_state_diagnosis",
+                                              {**self.options, **DIAGNOSIS_IPOPT_OPTIONS})
         return self._quick_solver
 
     def _ipopt(self, w0, u, p, cap: float, quick: bool = False):
