@@ -37,6 +37,7 @@ import numpy as np
 from gtmms_casadi.config import check_speed_fraction
 from gtmms_casadi.errors import InputError
 from gtmms_casadi.steady_state import DOMAIN_MARGIN, MAX_FILLING
+from gtmms_casadi.units.ball_mill_perfect_mixing import SPEED_RANGE
 
 
 @dataclass(frozen=True)
@@ -173,10 +174,9 @@ def unit_filling_cap(unit, speed_lo: float, speed_hi: float) -> float:
 
 
 #: The speed range (fraction of critical, open) a ``ball_mill_perfect_mixing`` unit
-#: accepts (``gtmms_casadi/units/ball_mill_perfect_mixing.py``, ``parse_parameters``: its
-#: ``speed_fraction`` in (0.4, 0.9)); an optimiser's bounds on it are held to the same range
+#: accepts (its ``speed_fraction``); an optimiser's bounds on it are held to the same range
 #: (not to Morrell's [0.56, 0.96] of a GTMMS mill's charge shape).
-PERFECT_MIXING_SPEED_RANGE = (0.4, 0.9)
+PERFECT_MIXING_SPEED_RANGE = SPEED_RANGE
 
 
 def check_unit_speed_bounds(unit, lo: float, hi: float) -> None:

@@ -151,6 +151,12 @@ def steady_contents(feed_by_class, water_tph, coefficients, matrix, residence_h,
     return s, water
 
 
+#: The speeds (fraction of critical, open interval) the unit accepts: where Morrell's net
+#: power of the ball charge (:func:`_power_model`) is used in practice; an optimiser's
+#: bounds on the speed are held to it (ocp/circuit_decisions.py).
+SPEED_RANGE = (0.4, 0.9)
+
+
 def parse_parameters(t, sizes) -> dict:
     """``[flowsheet.units.<name>]`` of a ``ball_mill_perfect_mixing`` unit.
 
@@ -166,8 +172,8 @@ def parse_parameters(t, sizes) -> dict:
         "residence_h": t.number("residence_min", low=0.0, open_low=True, unit="min") / 60.0,
         "rd_sizes_mm": t.numbers("rd_sizes_mm", low=0.0, open_low=True, unit="mm"),
         "ball_filling": t.number("ball_filling", 0.35, low=0.0, high=0.5, open_low=True),
-        "speed_fraction": t.number("speed_fraction", 0.75, low=0.4, high=0.9, open_low=True,
-                                   open_high=True),
+        "speed_fraction": t.number("speed_fraction", 0.75, low=SPEED_RANGE[0],
+                                   high=SPEED_RANGE[1], open_low=True, open_high=True),
         "ball_density_t_m3": t.number("ball_density_t_m3", 7.8, low=1.0, unit="t/m3"),
         "installed_power_kw": t.number("installed_power_kw", low=0.0, open_low=True,
                                        unit="kW"),
