@@ -442,3 +442,21 @@ def test_sensitivities_find_the_key_that_matters(sampling, scenarios, method):
     assert method in name
     assert sens[0].s1 > 0.9 and abs(sens[1].s1) < 0.05
     assert sens[0].swing_low < 0 < sens[0].swing_high
+
+
+def test_summary_with_one_solved_scenario_says_the_swing_is_not_defined():
+    """One scenario solved of four: no tornado swing exists; the summary says so instead of
+    printing "swing +nan / +nan"."""
+    from gtmms_casadi.sweep import analysis
+
+    b = {"key": "b.c", "distribution": "uniform", "low": 0.0, "high": 1.0}
+    spec = parse_sweep(sweep_dict({**b, "key": "a.b"}, b, sampling="lhs", scenarios=4))
+    u = spec.unit_sample()
+    n = len(u)
+    cols = {"scenario": np.arange(n),
+            "status": np.array(["ok"] + ["failed"] * (n - 1), dtype=object)}
+    for out in analysis.headline_outputs(spec.job["kind"]):
+        cols[out] = np.array([1.0] + [np.nan] * (n - 1))
+    text = "\n".join(analysis.summary_lines(cols, spec, u))
+    assert "nan" not in text
+    assert "swing not defined" in text

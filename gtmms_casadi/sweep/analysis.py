@@ -165,8 +165,16 @@ def summary_lines(cols: dict, spec, unit: np.ndarray) -> list[str]:
         for s in sorted(sens, key=lambda s: -_magnitude(s)):
             idx = "" if np.isnan(s.s1) else f"S1 {s.s1:6.3f}" + \
                 ("" if np.isnan(s.st) else f", ST {s.st:6.3f}") + "; "
-            lines.append(f"    {s.name:<40s} {idx}swing {s.swing_low:+.4g} / {s.swing_high:+.4g}")
+            lines.append(f"    {s.name:<40s} {idx}{_swing_words(s)}")
     return lines
+
+
+def _swing_words(s: "Sensitivity") -> str:
+    """The tornado swing as printed; where it is undefined (fewer than 2 solved scenarios,
+    or a key without spread among them) says so instead of printing nan."""
+    if np.isnan(s.swing_low) or np.isnan(s.swing_high):
+        return "swing not defined (fewer than 2 solved scenarios at the key's two ends)"
+    return f"swing {s.swing_low:+.4g} / {s.swing_high:+.4g}"
 
 
 def _magnitude(s: Sensitivity) -> float:
