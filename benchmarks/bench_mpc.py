@@ -22,11 +22,11 @@
 5. ``--step-time``: the step time of the condensed controller over the states of the whole
    scenario loop (every sample, the first one cold as in the loop), for the controllers of
    ``--variants`` (:data:`STEP_TIME_VARIANTS`; default the options at the start of the
-   second step-time session against today's with the compiled residual), each with its
-   own warm start, timed alternately state by state (the order swapped every state): p50,
-   p95 and max of the converged steps in wall and CPU time, the SQP iterations, Jacobians
-   and residuals evaluated, and the largest difference of the first moves where both
-   converged.
+   third step-time session, without the linearised first QP, against today's), each with
+   its own warm start, timed alternately state by state (the order swapped every state):
+   p50, p95 and max of the converged steps in wall and CPU time, the SQP iterations,
+   Jacobians and residuals evaluated, and the largest differences of the first moves and of
+   the merits (objectives) where both converged.
    ``--tight T``: the same with ``tol_feed_tph = T`` for both (the moves' agreement at a
    tighter stopping test).  docs/mpc.md, "Step time".
 """
@@ -215,16 +215,22 @@ def closed_loops(loop, sc, skip_ipopt, rti):
 
 
 #: The controllers --step-time can compare (CondensedOptions overrides; ``--variants``
-#: picks them, the first is the reference of the moves' differences): "session start" the
-#: options at the start of the second step-time session (commit 1faca79: Newton to 1e-9,
-#: the residual in CasADi's virtual machine), "before (866eb9e)" those before the first one,
-#: "today" the defaults, "today+jit" the defaults with the residual compiled by gcc.
-STEP_TIME_VARIANTS = {"session start": {"newton_tol": 1e-9},
+#: picks them, the first is the reference of the moves' differences): "no linear start"
+#: the options before the linearised first QP (``linear_start``: the defaults of the third
+#: step-time session's start), "session start" the options at the start of the second one
+#: (commit 1faca79: Newton to 1e-9, the residual in CasADi's virtual machine), "before
+#: (866eb9e)" those before the first one, "today" the defaults, "today+jit" the defaults
+#: with the residual compiled by gcc, the "tight" ones with ``tol_feed_tph`` 0.001 (where the
+#: moves of a stopping rule converge to).
+STEP_TIME_VARIANTS = {"no linear start": {"linear_start": False},
+                      "session start": {"newton_tol": 1e-9, "linear_start": False},
                       "before (866eb9e)": {"jacobian_reuse": None, "carry_correction": False,
-                                           "newton_tol": 1e-9},
-                      "today": {}, "today+jit": {"jit": True}}
+                                           "newton_tol": 1e-9, "linear_start": False},
+                      "today": {}, "today+jit": {"jit": True},
+                      "no linear start tight": {"linear_start": False, "tol_feed_tph": 1e-3},
+                      "today tight": {"tol_feed_tph": 1e-3}}
 #: the default --variants
-DEFAULT_VARIANTS = "session start,today+jit"
+DEFAULT_VARIANTS = "no linear start,today"
 
 
 def record_loop(loop, sc):
@@ -238,7 +244,7 @@ def _timed_steps(ctl, calls):
     """Each controller of ``ctl`` (name -> controller) over the calls, alternately state by
     state (order swapped every state): per controller a list of (move, outcome, wall s,
     Jacobians, residuals, CPU s of the process: less inflated than wall time when other jobs
-    share the cores)."""
+    share the cores, the merit at the move)."""
     out = {name: [] for name in ctl}
     for i, (x, d, u_prev, kw) in enumerate(calls):
         names = list(ctl) if i % 2 == 0 else list(ctl)[::-1]
@@ -250,7 +256,7 @@ def _timed_steps(ctl, calls):
             cpu = time.process_time() - c0
             st = mpc.predictor.stats
             out[name].append((r.feed_tph, r.outcome, t, st["jacobians"] - st0["jacobians"],
-                              st["residuals"] - st0["residuals"], cpu))
+                              st["residuals"] - st0["residuals"], cpu, r.objective))
     return out
 
 
@@ -297,9 +303,10 @@ def compare_step_time(loop, calls, tight=None, variants=DEFAULT_VARIANTS):
         t = np.array([r[2] for r in conv]) if conv else np.array([np.nan])
         cpu = np.array([r[5] for r in conv]) if conv else np.array([np.nan])
         its = np.array([r[1].iterations for r in conv], dtype=int)
-        both = [(a[0], b[0]) for a, b in zip(rows, res[ref])
+        both = [(a, b) for a, b in zip(rows, res[ref])
                 if a[1].status == "converged" and b[1].status == "converged"]
-        dF = max(abs(a - b) for a, b in both) if both else np.nan
+        dF = max(abs(a[0] - b[0]) for a, b in both) if both else np.nan
+        dphi = max(abs(a[6] - b[6]) for a, b in both) if both else np.nan
         print(f"  {name:18s}: {len(conv)}/{len(rows)} converged; converged steps p50 "
               f"{np.median(t):.3f} s, p95 {np.percentile(t, 95):.3f} s, max {np.max(t):.3f} s "
               f"(CPU {np.median(cpu):.3f} / {np.percentile(cpu, 95):.3f} / {np.max(cpu):.3f} s); "
@@ -307,8 +314,8 @@ def compare_step_time(loop, calls, tight=None, variants=DEFAULT_VARIANTS):
               f"{its.sum()} (steps of 1/2/3/4/5+ iterations: "
               f"{'/'.join(str(int(np.sum(its == k))) for k in (1, 2, 3, 4))}/"
               f"{int(np.sum(its >= 5))}); Jacobians {sum(r[3] for r in rows)}, residuals "
-              f"{sum(r[4] for r in rows)}; first moves vs {ref}: max |dF1| {dF:.2g} t/h",
-              flush=True)
+              f"{sum(r[4] for r in rows)}; first moves vs {ref}: max |dF1| {dF:.2g} t/h, "
+              f"merits max |dphi| {dphi:.2g}", flush=True)
     return res
 
 

@@ -120,6 +120,20 @@ class NewtonStep:
     #: the inputs v at which ``lu`` was evaluated; whether it was a caller's (``lu0``)
     v_lu: np.ndarray | None = None
     reused: bool = False
+    #: the step's own data, set by a caller that may linearise about the step later
+    #: (:meth:`ocp.prediction.HorizonPredictor.linearised`): the scaled previous state
+    #: xp and the inputs v it was solved at, and dG/dv there (nw, nv)
+    xp: np.ndarray | None = None
+    v: np.ndarray | None = None
+    gv: np.ndarray | None = None
+
+    def tangent(self, xp, v) -> np.ndarray:
+        """The first-order (Newton-predictor) solution of the step from another previous
+        state xp at other inputs v: w + A^-1 ([xp - self.xp ; 0] - dG/dv (v - self.v)), with
+        this step's LU as A (dG/dxp = [-I; 0]); one back-substitution, no residual."""
+        rhs = -(self.gv @ (np.asarray(v, dtype=float) - self.v))
+        rhs[:self.xp.size] += xp - self.xp
+        return self.w + self.lu.solve(rhs)
 
     @property
     def lu_distance(self) -> float:

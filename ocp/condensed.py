@@ -274,6 +274,7 @@ class CondensedOptions:
     newton_refresh_ratio: float = NEWTON_REFRESH_RATIO
     final_jacobian_tol: float | None = None
     jit: bool = False
+    linear_start: bool = True
 
     def __post_init__(self):
         if self.qp_solver not in QP_SOLVER_OPTIONS:
@@ -300,7 +301,7 @@ class CondensedOptions:
                 check.positive(getattr(self, name), name)
         check.in_range(self.newton_refresh_ratio, "newton_refresh_ratio", 0.0, 1.0,
                        open_low=True, open_high=True)
-        for name in ("carry_correction", "jit"):
+        for name in ("carry_correction", "jit", "linear_start"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"{name} must be true or false, got "
                                  f"{getattr(self, name)!r}")
@@ -798,7 +799,7 @@ class CondensedMPC(SQPProblem):
         t0 = time.perf_counter()
         V, W = self._initial_moves(ctx, warm)
         try:
-            pred = self._first_prediction(V, W, x_hat, d_hat, ctx)
+            V, pred, n_lin = self._start(V, W, x_hat, d_hat, ctx)
         except SolverError as exc:
             self._warm = None
             if raise_on_failure:
@@ -806,6 +807,7 @@ class CondensedMPC(SQPProblem):
             return self._failed(ctx["u_prev"], ctx["share_lo"], exc, time.perf_counter() - t0)
         phi, _ = self._merit(pred, V, ctx)
         run = SQPRun(x_hat, d_hat, ctx, t0, V, pred, phi, watchdog=self.options.watchdog)
+        run.n_linear = n_lin
         iterate(self, run)
         return self._finish(run, raise_on_failure)
 
@@ -848,6 +850,40 @@ class CondensedMPC(SQPProblem):
         return self.predictor.run(x_hat, None, None, guess=guess, plan=plan,
                                   reuse=reuse if tol is not None else None, reuse_shift=shift,
                                   reuse_tol=tol or 0.0, carry=carry)
+
+    def _start(self, V, W, x_hat, d_hat, ctx):
+        """(V, prediction, QPs before it): the first iterate and its prediction - with
+        ``linear_start`` (a warm step, not real-time iteration) moved first by the QP of
+        :meth:`_linear_start`, and back at the shifted moves V if its prediction fails."""
+        o = self.options
+        if o.linear_start and not o.rti and W is not None:
+            V1, W1, n_lin = self._linear_start(V, W, x_hat, d_hat, ctx)
+            if n_lin:
+                try:
+                    return V1, self._first_prediction(V1, W1, x_hat, d_hat, ctx), n_lin
+                except SolverError:
+                    pass            # Newton failed at the moved start: from the shifted moves
+        return V, self._first_prediction(V, W, x_hat, d_hat, ctx), 0
+
+    def _linear_start(self, V, W, x_hat, d_hat, ctx):
+        """(V, W, QPs solved): the first iterate moved by a QP on the previous sample's
+        prediction linearised to the new state and disturbance estimates
+        (:meth:`HorizonPredictor.linearised`: no simulation), W its trajectory; (V, W, 0)
+        unchanged when there is no such prediction or the QP fails."""
+        prev = self._warm[2] if self._warm is not None else None
+        if prev is None:
+            return V, W, 0
+        plan = self._plan(V, ctx)
+        plan[:, 1] += d_hat
+        lin = self.predictor.linearised(prev, x_hat, plan)
+        if lin is None:
+            return V, W, 0
+        try:
+            q, _, _ = self._qp_solve(self._qp_data(V, lin, ctx), ctx, None)
+        except SolverError:
+            return V, W, 0
+        V1 = q[:self.nV]
+        return V1, lin.guess_at(self._per_sample_delta(V1, V, ctx)), 1
 
     def _first_prediction(self, V, W, x_hat, d_hat, ctx) -> Prediction:
         """The prediction at the first iterate, from the warm trajectory W if there is one
@@ -975,7 +1011,7 @@ class CondensedMPC(SQPProblem):
                             out.solve_time_s, run.phi, n_pred=run.n_pred, n_soc=run.n_soc,
                             n_relaxed=run.n_relaxed, n_restarts=run.n_restarts,
                             trial_steps=run.trial_steps, lin_point=run.lin_point,
-                            n_refreshed=run.n_refreshed)
+                            n_refreshed=run.n_refreshed, n_linear=run.n_linear)
         step.outcome = out
         return step
 
@@ -1025,6 +1061,7 @@ class CondensedMPC(SQPProblem):
                           "max_residual": pred.max_residual,
                           "jacobians_reused": extra.get("n_reused"),
                           "sensitivity_refreshes": extra.get("n_refreshed"),
+                          "linear_start_qps": extra.get("n_linear"),
                           "lu_distance": pred.lu_distance}
         return step
 

@@ -182,16 +182,15 @@ class HorizonPredictor:
         state held), and the LU of step i + shift of the prediction ``reuse`` if
         :meth:`~estimation.implicit_euler.ImplicitEulerStep.reusable` there (the last step's
         LU for rows shifted past the horizon)."""
+        cand = (reuse.steps[min(i + shift, len(reuse.steps) - 1)]
+                if reuse is not None and reuse.steps else None)
         if guess is not None:
             w0 = guess[i]
         elif w_prev is not None:
             w0 = w_prev
         else:
             w0 = self.initial_w(xp, v)
-        lu0 = None
-        if reuse is not None and reuse.steps:
-            cand = reuse.steps[min(i + shift, len(reuse.steps) - 1)]
-            lu0 = cand if self.core.reusable(cand, w0, v, tol) else None
+        lu0 = cand if cand is not None and self.core.reusable(cand, w0, v, tol) else None
         if carry and guess is not None and i > 0:
             # the correction Newton made to the previous step's guess, carried over: the
             # guess's error (at a new sample, the state estimate's correction) persists
@@ -222,7 +221,9 @@ class HorizonPredictor:
         they are within ``reuse_tol`` (:meth:`_start`; its step i + ``reuse_shift`` for step
         i: ``substeps`` when it is the previous sample's); None: a Jacobian at every step's
         guess.  carry: start each step from its guess row plus the correction Newton made to
-        the previous row (a guess that is the previous sample's trajectory, shifted)."""
+        the previous row (a guess that is the previous sample's trajectory, shifted).  Each
+        step keeps its previous state, inputs and dG/dv (:class:`~estimation.implicit_euler.
+        NewtonStep`, for :meth:`linearised`)."""
         N, M, nv, nx, nw = self.N, self.M, self.nv, self.nx, self.nw
         xp = np.asarray(x0, dtype=float) / self.xsc
         plan = self.plan(feed, share, speed, water) if plan is None else plan
@@ -246,6 +247,7 @@ class HorizonPredictor:
                 w0, lu0 = self._start(i, guess, w_prev, xp, v, reuse, reuse_shift, reuse_tol,
                                       carry)
                 st = self.solve_step(w0, xp, v, lu0)
+                st.xp, st.v = xp, np.array(v, dtype=float)
                 steps.append(st)
                 w, lu = st.w, st.lu
                 iters += st.iterations
@@ -253,7 +255,7 @@ class HorizonPredictor:
                 rmax = max(rmax, st.residual)
                 W[i] = w
                 if sensitivities:
-                    gv = self.core.dG_dv(w, xp, v)
+                    gv = st.gv = self.core.dG_dv(w, xp, v)
                     rhs = np.zeros((nw, cols))
                     rhs[:nx] = Sx[:, :cols]
                     rhs[:, k * nv:cols] -= gv[:, mv]
@@ -272,6 +274,44 @@ class HorizonPredictor:
         return Prediction(y=Y, dy=dY, w=W, dw=dW, newton_iterations=iters, jacobians=jacs,
                           max_residual=rmax, projections=self.stats["projections"] - proj0,
                           steps=steps, reused=sum(st.reused for st in steps))
+
+    def linearised(self, prev: Prediction, x0, plan) -> Prediction | None:
+        """The prediction of ``plan`` from x0 (t) to first order about ``prev``, the previous
+        sample's prediction shifted by a sample: no Newton, no residual.
+
+        Each step is the step of ``prev`` it is shifted from (step i + substeps; the last
+        step for the rows past its horizon) linearised to the new previous state and inputs
+        (:meth:`~estimation.implicit_euler.NewtonStep.tangent`, one back-substitution with
+        that step's LU), so the state estimate's and the disturbance estimate's changes
+        and any change of the moves enter to first order; the outputs are evaluated at
+        those steps.  The sensitivities are ``prev``'s shifted by a sample (sample k's
+        response to move m is prev's of sample k + 1 to move m + 1; the last sample's
+        response is taken as prev's last sample's: the same lags).  None if ``prev`` lacks
+        the steps' data (a prediction without sensitivities).  Used for a first QP before
+        the first prediction of a sample (:class:`ocp.condensed.CondensedOptions`
+        ``linear_start``)."""
+        N, M, nv, nx = self.N, self.M, self.nv, self.nx
+        steps = prev.steps or []
+        if prev.dy is None or prev.dw is None or len(steps) != N * M or \
+                any(st.gv is None for st in steps):
+            return None
+        xp = np.asarray(x0, dtype=float) / self.xsc
+        W = np.empty((N * M, self.nw))
+        Y = np.empty((N, len(self.outputs)))
+        for k in range(N):
+            for j in range(M):
+                i = k * M + j
+                W[i] = np.maximum(steps[min(i + M, N * M - 1)].tangent(xp, plan[k]), 0.0)
+                xp = W[i, :nx]
+            Y[k] = self._y(W[i], plan[k])[0]
+        dY = np.zeros_like(prev.dy)
+        dW = np.zeros_like(prev.dw)
+        dY[:N - 1, :, :(N - 1) * nv] = prev.dy[1:, :, nv:]
+        dY[N - 1] = prev.dy[N - 1]
+        dW[:(N - 1) * M, :, :(N - 1) * nv] = prev.dw[M:, :, nv:]
+        dW[(N - 1) * M:] = prev.dw[(N - 1) * M:]
+        return Prediction(y=Y, dy=dY, w=W, dw=dW, newton_iterations=0, jacobians=0,
+                          max_residual=float("nan"))
 
     def casadi_function(self, rootfinder: str = "newton") -> ca.Function:
         """The same prediction as one CasADi Function (feed[N], share[N], x0, guess) ->

@@ -73,6 +73,7 @@ class SQPRun:
     n_relaxed: int = 0
     n_restarts: int = 0
     n_refreshed: int = 0                # sensitivities refreshed at the solution
+    n_linear: int = 0                   # QPs on a linearised prediction before the first
 
     @property
     def converged(self) -> bool:
