@@ -25,6 +25,7 @@ import numpy as np
 
 from .circuit_checks import CircuitChecks
 from .circuit_jacobian import CircuitJacobian
+from .errors import InputError
 from .gtmms_mill_model import evaluate_outputs
 from .layout import MillLayout
 from .mill_functions import output_kinds
@@ -151,12 +152,22 @@ class CircuitSystem(CircuitChecks, CircuitJacobian):
         return evaluate_outputs(self, x, u, p)
 
     def inputs(self, feed_rate: float | None = None, blend: dict | None = None,
-               water: float | None = None, speed: float | None = None) -> np.ndarray:
+               water: float | None = None, speed: float | None = None,
+               unit_speeds: dict | None = None) -> np.ndarray:
         """The numeric input vector u, from the config's feed with overrides (validated);
-        the other mills' speeds their definitions'."""
+        the other mills' speeds (fraction of critical) their definitions', or
+        ``unit_speeds`` {mill unit: speed}, each checked against its power model
+        (ConfigError naming the unit's speed key)."""
         values = self.mill.input_values(feed_rate, blend, water, speed)
+        unit_speeds = dict(unit_speeds or {})
+        unknown = sorted(set(unit_speeds) - {m.name for m in self.mill_units})
+        if unknown:
+            raise InputError(f"unit speeds: {', '.join(map(repr, unknown))} is not a mill of "
+                             f"the circuit after the first (its mills: "
+                             f"{', '.join(m.name for m in self.mill_units) or 'none'})")
         if self.mill_units:
-            values["unit_speed"] = [m.speed_fraction for m in self.mill_units]
+            values["unit_speed"] = [m.check_speed(unit_speeds[m.name]) if m.name in unit_speeds
+                                    else m.speed_fraction for m in self.mill_units]
         return self.layout.inputs.pack(**values)
 
     def first_mill_numeric(self, x, u, p) -> tuple:

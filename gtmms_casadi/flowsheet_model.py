@@ -97,9 +97,17 @@ class FlowsheetModel:
 
     # ------------------------------------------------------------------ numbers
     def inputs(self, feed_rate: float | None = None, blend: dict | None = None,
-               water: float | None = None, speed: float | None = None) -> np.ndarray:
-        """The numeric input vector u, from the config's feed with overrides (validated)."""
-        return self.system.inputs(feed_rate, blend, water, speed)
+               water: float | None = None, speed: float | None = None,
+               unit_speeds: dict | None = None) -> np.ndarray:
+        """The numeric input vector u, from the config's feed with overrides (validated);
+        ``unit_speeds`` {mill unit: fraction of critical}: the speeds of a circuit's mills
+        after the first (the input ``unit_speed``)."""
+        if not self.is_circuit:
+            if unit_speeds:
+                raise InputError(f"unit speeds {sorted(unit_speeds)}: the model is one mill "
+                                 f"(its speed is mill.speed_fraction)")
+            return self.system.inputs(feed_rate, blend, water, speed)
+        return self.system.inputs(feed_rate, blend, water, speed, unit_speeds)
 
     def parameter_values(self, overrides: dict | None = None) -> np.ndarray:
         """Numeric parameter vector: config values with ``overrides`` by name, checked."""

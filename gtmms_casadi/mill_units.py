@@ -27,12 +27,14 @@ Units: mass t, flow t/h, power kW.
 
 from __future__ import annotations
 
+import math
 from types import SimpleNamespace
 
 import casadi as ca
 import numpy as np
 
-from .errors import InputError
+from .config import check_speed_fraction
+from .errors import ConfigError, InputError
 from .grid_mapping import redistribution_matrix
 from .gtmms_mill_model import GtmmsMillModel
 from .units import ball_mill_perfect_mixing as pm
@@ -71,6 +73,13 @@ class GtmmsMillUnit:
         self.prefix = unit_parameter_prefix(name)
         self.speed_fraction = model.config.mill.speed_fraction
         self.installed_power_kw = model.config.mill.installed_power_kw
+        #: the key path of the unit's speed (fraction of critical): its definition's own
+        self.speed_key = f"{self.prefix}mill.speed_fraction"
+
+    def check_speed(self, value: float) -> float:
+        """``value`` (fraction of critical) if the unit's power model is defined there, else
+        :class:`ConfigError` naming :attr:`speed_key` and the domain."""
+        return check_speed_fraction(value, self.model.config.power.model, key=self.speed_key)
 
     def register(self, P) -> ca.SX:
         """The unit's parameters in the circuit's set, in its own model's order."""
@@ -182,9 +191,23 @@ class PerfectMixingMillUnit:
         self.prefix = unit_parameter_prefix(name)
         self.speed_fraction = parameters["speed_fraction"]
         self.installed_power_kw = parameters["installed_power_kw"]
+        #: the key path of the unit's speed (fraction of critical)
+        self.speed_key = f"{self.prefix}speed_fraction"
         self.weights = pm.interpolation_weights(parameters["rd_sizes_mm"], sizes.representative)
         self.matrix = broadbent_callcott_matrix(sizes)
         self.power_model = parameters["power_model"]
+
+    def check_speed(self, value: float) -> float:
+        """``value`` (fraction of critical) inside the unit's speed range
+        (:data:`~gtmms_casadi.units.ball_mill_perfect_mixing.SPEED_RANGE`), else
+        :class:`ConfigError` naming :attr:`speed_key`."""
+        lo, hi = pm.SPEED_RANGE
+        v = float(value)
+        if not (math.isfinite(v) and lo < v < hi):
+            raise ConfigError(self.speed_key, f"{v:g} is outside ({lo:g}, {hi:g}), the speeds "
+                                              f"(fraction of critical) of the {self.kind} "
+                                              f"unit's power model")
+        return v
 
     def register(self, P) -> ca.SX:
         par = self.par

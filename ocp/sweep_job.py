@@ -20,7 +20,8 @@ from .optimise import (DEFAULT_FILLING_MAX, InfeasibleSpec, OptimisationSpec, Pr
 
 def optimisation_spec(job: dict, model, inputs: dict | None = None) -> OptimisationSpec:
     """The ``OptimisationSpec`` of an optimise job, with a scenario's fixed blend shares
-    and speed as degenerate bounds (:class:`InputError` for a bad option)."""
+    and speeds (the first mill's, the other mills') as degenerate bounds
+    (:class:`InputError` for a bad option)."""
     inputs = inputs or {}
     product = ()
     if job.get("p80_max_mm") is not None:
@@ -48,7 +49,8 @@ def optimisation_spec(job: dict, model, inputs: dict | None = None) -> Optimisat
         power_max_kw=job.get("power_max_kw"), filling_max=job.get("filling_max", DEFAULT_FILLING_MAX),
         blend_bounds=bounds,
         feed_bounds_tph=_maybe_pair(job.get("feed_bounds_tph")),
-        speed_bounds=_maybe_pair(speed))
+        speed_bounds=_maybe_pair(speed),
+        mill_speed_bounds={m: (v, v) for m, v in inputs.get("unit_speeds", {}).items()})
 
 
 def _maybe_pair(value):

@@ -7,10 +7,13 @@ one of three ways, so that the model is rebuilt only where it must be:
   its key path: :class:`~gtmms_casadi.parameters.ParameterSet`) - 4D normalisers, JK A and
   b, transport and grate parameters, breakage efficiency, energy scale.  The scenario sets
   p; the model and its solver are built once per worker.
-* **input**: ``feed.rate_tph``, ``feed.water_tph``, ``feed.blend.<component>`` and
-  ``mill.speed_fraction`` are entries of the input vector u (``MillModel.inputs``: a blend
-  share given for some components leaves the rest in their configured ratio; a feed rate
-  without a water key keeps the configured water-to-solids ratio).  No rebuild either.
+* **input**: ``feed.rate_tph``, ``feed.water_tph``, ``feed.blend.<component>``,
+  ``mill.speed_fraction`` and, in a circuit, the speed of each mill after the first
+  (``flowsheet.units.<mill>.speed_fraction`` of a perfect-mixing ball mill,
+  ``flowsheet.units.<mill>.mill.speed_fraction`` of a GTMMS mill unit) are entries of the
+  input vector u (``MillModel.inputs``: a blend share given for some components leaves the
+  rest in their configured ratio; a feed rate without a water key keeps the configured
+  water-to-solids ratio).  No rebuild either.
 * **structural**: any other number (or list of numbers, with ``scale = true``) of the
   config - densities (SG), feed size tables, mill dimensions - is built into the model's
   constants.  A scenario with another structural value builds another model; the runner
@@ -55,6 +58,8 @@ class KeyRole:
     key: str
     role: str
     base: object
+    #: the mill unit whose speed an input key sets ("" for the other keys)
+    unit: str = ""
 
 
 @dataclass(frozen=True)
@@ -86,6 +91,8 @@ class ScenarioMap:
                 structural[key] = value
             elif key.startswith("feed.blend."):
                 inputs.setdefault("blend", {})[key.removeprefix("feed.blend.")] = value
+            elif self.roles[key].unit:
+                inputs.setdefault("unit_speeds", {})[self.roles[key].unit] = value
             else:
                 inputs[INPUT_KEYS[key]] = value
         return params, inputs, structural
@@ -160,10 +167,16 @@ def resolve_keys(spec: SweepSpec, model) -> ScenarioMap:
     leaves = config_leaves(cfg)
     params = model.parameters
     inputs = {**INPUT_KEYS, **{f"feed.blend.{c}": "blend" for c in model.components}}
+    unit_speeds = {u.speed_key: u for u in getattr(model, "mill_units", ())}
+    inputs.update({k: "unit_speeds" for k in unit_speeds})
     roles = {}
     for v in spec.varied:
         for key in v.keys:
             roles[key] = _role(key, v, cfg, leaves, params, inputs, spec.job["kind"], model)
+            if key in unit_speeds:
+                unit = unit_speeds[key]
+                roles[key] = KeyRole(key=key, role="input", base=float(unit.speed_fraction),
+                                     unit=unit.name)
     return ScenarioMap(varied=spec.varied, roles=roles)
 
 
@@ -187,7 +200,9 @@ def _role(key, v: Varied, cfg, leaves, params, inputs, job_kind, model=None) -> 
     return KeyRole(key=key, role=role, base=base)
 
 
-def _input_base(key: str, cfg) -> float:
+def _input_base(key: str, cfg) -> float | None:
+    if key.startswith("flowsheet.units."):
+        return None          # a mill unit's speed: its unit's (resolve_keys)
     if key.startswith("feed.blend."):
         return float(cfg.feed["blend"][key.removeprefix("feed.blend.")])
     if key == "mill.speed_fraction":
