@@ -26,7 +26,6 @@ import numpy as np
 from .circuit_system import CircuitSystem
 from .errors import InputError
 from .gtmms_mill_model import GtmmsMillModel, evaluate_outputs, rate_terms_numeric
-from .sizes import passing_at, size_at_passing
 from .units.flowsheet import FlowsheetAssembly
 
 #: What the flowsheet model takes from its first mill unit as it is (the mill's configuration,
@@ -35,7 +34,8 @@ FROM_FIRST_MILL = (
     "sizes", "components", "density", "feed_retained", "power_model", "mill_volume_m3",
     "segment_volume_m3", "has_balls", "appearance", "filling_limit",
     "filling_domain_description", "lifted_power_and_filling", "filling_of", "_nominal_blend",
-    "_nominal_feed", "_nominal_volume_fractions", "_dem_table", "_class_label")
+    "_nominal_feed", "_nominal_volume_fractions", "_dem_table", "_class_label",
+    "size_at_passing", "passing_at")
 #: What it takes from its system: the vectors and the Functions.
 FROM_SYSTEM = ("layout", "parameters", "dae", "aggregates", "ode", "outputs", "rate_terms",
                "output_names", "output_kinds", "_sym")
@@ -147,16 +147,6 @@ class FlowsheetModel:
     def unit_parameter_vector(self, j: int, p) -> np.ndarray:
         """The numeric parameter vector of other mill j (its own model's order) from p."""
         return self.system.unit_parameter_vector(j, p)
-
-    def size_at_passing(self, passing, fraction: float):
-        """Size (mm) at which a cumulative passing curve reaches ``fraction`` (e.g. P80):
-        :func:`gtmms_casadi.sizes.size_at_passing` on this model's sieves."""
-        return size_at_passing(self.sizes, passing, fraction)
-
-    def passing_at(self, passing, size_mm: float):
-        """Cumulative passing (fraction) at ``size_mm`` from passing at the sieves:
-        :func:`gtmms_casadi.sizes.passing_at` on this model's sieves."""
-        return passing_at(self.sizes, passing, size_mm)
 
     # ------------------------------------------------------------------ checks
     def check_parameters(self, p) -> None:

@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 
 from gtmms_casadi.errors import InputError
-from gtmms_casadi.mill import MillModel
-from gtmms_casadi.sizes import SizeClasses
+from gtmms_casadi.sizes import SizeClasses, size_at_passing
 from gtmms_casadi.units.stream import Stream, check_compatible, split_by_partition
 
 SIZES = SizeClasses.sqrt2(32.0, 0.5)
@@ -31,8 +30,7 @@ def test_totals_and_vector_roundtrip():
 def test_passing_and_p80_follow_the_project_convention():
     s = _stream()
     np.testing.assert_allclose(s.passing(), SIZES.passing_from_retained(s.blend()))
-    shim = type("Shim", (), {"sizes": SIZES})()
-    expected = float(MillModel.size_at_passing(shim, s.passing(), 0.8))
+    expected = float(size_at_passing(SIZES, s.passing(), 0.8))
     assert s.p80_mm() == pytest.approx(expected, rel=1e-14)
     # P80 lies between the sieves that bracket 80 % passing
     p = s.passing()
