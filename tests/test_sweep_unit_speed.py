@@ -1,6 +1,7 @@
 """A circuit's other mills' speeds as inputs: ``MillModel.inputs(unit_speeds=...)`` and the
 sweep key ``flowsheet.units.<mill>.speed_fraction`` (an input: no model rebuilt per value,
-where it was a structural key that built a model for every speed)."""
+where it was a structural key that built a model for every speed); and the sweep summary
+of a circuit (its energy and power, each mill's power)."""
 
 from __future__ import annotations
 
@@ -49,7 +50,7 @@ def test_unit_speeds_on_one_mill_are_refused():
         m.inputs(unit_speeds={"ball_mill": 0.7})
 
 
-def test_a_sweep_over_the_ball_mill_speed_is_an_input(sabc, tmp_path):
+def test_a_sweep_over_the_ball_mill_speed_is_an_input(sabc, tmp_path, capsys):
     from gtmms_casadi.cli import main
     from gtmms_casadi.sweep.keys import resolve_keys
     from gtmms_casadi.sweep.spec import parse_sweep
@@ -65,6 +66,15 @@ def test_a_sweep_over_the_ball_mill_speed_is_an_input(sabc, tmp_path):
     out = tmp_path / "out.csv"
     assert main(["sweep", str(SABC), str(sweep), "--out", str(out), "--workers", "1"]) == 0
     rows = {float(r[KEY]): r for r in csv.DictReader(out.open())}
+    # the circuit's summary: its energy and power (every mill), and each mill's power
+    text = capsys.readouterr().out
+    assert "circuit specific energy (per t of fresh feed) [kWh/t]" in text
+    assert "net power of mill sag [kW]" in text and "net power of mill ball_mill [kW]" in text
+    for r in rows.values():
+        total = float(r["power_sag_kw"]) + float(r["power_ball_mill_kw"])
+        assert float(r["circuit_power_kw"]) == pytest.approx(total, rel=1e-12)
+        assert float(r["circuit_specific_energy_kwh_t"]) == pytest.approx(
+            total / float(r["feed_rate_tph"]), rel=1e-12)
     assert [r["status"] for r in rows.values()] == ["ok", "ok"]
     # one model for both speeds, and the faster ball mill draws more power
     assert sum(float(r["build_s"]) > 0 for r in rows.values()) <= 1

@@ -2,7 +2,9 @@
 
 Outputs analysed (:func:`headline_outputs`): the optimise job's throughput (the optimal
 fresh feed, t/h) or, for the steady job at a given feed, its specific energy (kWh/t) and
-net power (kW); and the blend's product P80 (mm) for both.  Distributions are over the
+net power (kW) - on a circuit with several mills the circuit's (every mill's power, per
+tonne of fresh feed), and each mill's power beside it; and the blend's product P80 (mm)
+for both.  Distributions are over the
 scenarios with status ``ok``; the share of the others is reported with them (a failed
 steady state is an overloaded mill or no balance: an answer too).
 
@@ -40,6 +42,9 @@ LABELS = {
     "p80_blend_mm": ("product P80 (blend)", "mm"),
     "filling": ("filling", "-"),
     "circulating_load": ("circulating load", "-"),
+    "circuit_power_kw": ("circuit net power (every mill)", "kW"),
+    "circuit_specific_energy_kwh_t": ("circuit specific energy (per t of fresh feed)",
+                                      "kWh/t"),
 }
 
 
@@ -55,11 +60,30 @@ class Sensitivity:
     swing_high: float
 
 
-def headline_outputs(job_kind: str) -> list[str]:
-    """The output columns a sweep's summary and plots show, most telling first."""
+def headline_outputs(job_kind: str, cols=()) -> list[str]:
+    """The output columns a sweep's summary and plots show, most telling first; with the
+    result columns ``cols`` of a circuit with several mills, the circuit's energy and power
+    in place of the first mill's."""
     if job_kind == "optimise":
         return ["feed_rate_tph", "p80_blend_mm"]
+    if "circuit_power_kw" in cols:
+        return ["circuit_specific_energy_kwh_t", "p80_blend_mm", "circuit_power_kw"]
     return ["specific_energy_kwh_t", "p80_blend_mm", "power_kw"]
+
+
+def mill_power_columns(cols) -> list[str]:
+    """Each mill's power column of a circuit's results (``power_<mill>_kw``)."""
+    return [c for c in cols if c.startswith("power_") and c.endswith("_kw")
+            and c != "power_kw"]
+
+
+def label(column: str) -> tuple[str, str]:
+    """(label, unit) of an output column, a mill's power column included."""
+    if column in LABELS:
+        return LABELS[column]
+    if column in mill_power_columns([column]):
+        return f"net power of mill {column[len('power_'):-len('_kw')]}", "kW"
+    raise KeyError(column)
 
 
 def columns(table) -> dict:
@@ -152,15 +176,17 @@ def summary_lines(cols: dict, spec, unit: np.ndarray) -> list[str]:
     lines = [f"  {n} scenarios in the results: "
              + ", ".join(f"{s} {c}" for s, c in sorted(counts.items(), key=lambda t: -t[1]))]
     ok = cols["status"].astype(str) == "ok"
-    for out in headline_outputs(spec.job["kind"]):
-        label, unit_name = LABELS[out]
+    heads = headline_outputs(spec.job["kind"], cols)
+    mills = mill_power_columns(cols) if spec.job["kind"] != "optimise" else []
+    for out in heads + mills:
+        name, unit_name = label(out)
         q = percentiles(cols[out][ok])
-        lines.append(f"  {label} [{unit_name}]: " + ", ".join(
+        lines.append(f"  {name} [{unit_name}]: " + ", ".join(
             f"P{p} {v:.4g}" for p, v in q.items()))
-    for out in headline_outputs(spec.job["kind"])[:2]:
+    for out in heads[:2]:
         sens, method = sensitivities(cols, spec, unit, out)
-        label, unit_name = LABELS[out]
-        lines.append(f"  sensitivity of {label} ({method}; swing {unit_name}, low / high "
+        name, unit_name = label(out)
+        lines.append(f"  sensitivity of {name} ({method}; swing {unit_name}, low / high "
                      f"fifth of each key):")
         for s in sorted(sens, key=lambda s: -_magnitude(s)):
             idx = "" if np.isnan(s.s1) else f"S1 {s.s1:6.3f}" + \

@@ -26,7 +26,7 @@ FINE_TICKS_MM = tuple(m * 10.0 ** e for e in range(-2, 4) for m in (1, 1.5, 2, 3
 def plot_sweep(cols: dict, spec, unit: np.ndarray, components, path: str) -> None:
     """Write the sweep figure (module docstring) to ``path``."""
     ok = cols["status"].astype(str) == "ok"
-    main, p80 = analysis.headline_outputs(spec.job["kind"])[:2]
+    main, p80 = analysis.headline_outputs(spec.job["kind"], cols)[:2]
     fig, axes = plt.subplots(2, 2, figsize=(12, 8.5))
     _histogram(axes[0, 0], cols[main][ok], main, ok)
     _p80_ecdf(axes[0, 1], cols, ok, components)
@@ -42,7 +42,7 @@ def plot_sweep(cols: dict, spec, unit: np.ndarray, components, path: str) -> Non
 
 
 def _histogram(ax, values, column, ok) -> None:
-    label, unit = analysis.LABELS[column]
+    label, unit = analysis.label(column)
     v = values[np.isfinite(values)]
     if v.size:
         ax.hist(v, bins=min(40, max(8, v.size // 15)), color=COLOURS[0], alpha=0.8)
@@ -94,7 +94,7 @@ def _size_ticks(ax, low: float, high: float) -> None:
 def _tornado(ax, sens, column, method) -> None:
     """One bar per key from the mean output at its low fifth to that at its high fifth
     (relative to the overall mean); red where the output rises with the key."""
-    label, unit = analysis.LABELS[column]
+    label, unit = analysis.label(column)
     order = sorted(sens, key=analysis._magnitude)
     y = np.arange(len(order))
     low = np.array([s.swing_low for s in order])

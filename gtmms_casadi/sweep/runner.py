@@ -92,7 +92,8 @@ def output_columns(components, job_kind: str, circuit: bool = False,
                    mills: tuple = ()) -> list[tuple[str, str]]:
     """(name, type) of the result columns after the scenario id and the varied values;
     type "float", "int" or "str"; a circuit adds its circulating load, a circuit with several
-    mills each mill's power, filling and specific energy (per t of fresh feed)."""
+    mills each mill's power, filling and specific energy (per t of fresh feed) and the
+    circuit's power (every mill) and specific energy."""
     cols = [("status", "str"), ("message", "str"), ("solver_status", "str"),
             ("iterations", "int"), ("wall_s", "float"), ("build_s", "float"),
             ("start", "str"), ("worker", "str"),
@@ -108,6 +109,8 @@ def output_columns(components, job_kind: str, circuit: bool = False,
     for m in mills:
         cols += [(f"power_{m}_kw", "float"), (f"filling_{m}", "float"),
                  (f"specific_energy_{m}_kwh_t", "float")]
+    if mills:
+        cols += [("circuit_power_kw", "float"), ("circuit_specific_energy_kwh_t", "float")]
     if job_kind == "optimise":
         cols += [("objective_value", "float"), ("active_constraints", "str")]
     return cols
@@ -134,6 +137,10 @@ def steady_columns(ss) -> dict:
             row[f"filling_{name}"] = float(np.atleast_1d(o["mill_filling"])[j])
             row[f"specific_energy_{name}_kwh_t"] = power / ss.feed_rate_tph \
                 if ss.feed_rate_tph > 0 else float("nan")
+        total = float(np.sum(np.atleast_1d(o["mill_power_kw"])))
+        row["circuit_power_kw"] = total
+        row["circuit_specific_energy_kwh_t"] = total / ss.feed_rate_tph \
+            if ss.feed_rate_tph > 0 else float("nan")
     for c, b in zip(m.components, L.inputs.get(ss.u, "blend")):
         row[f"blend_{c}"] = float(b)
         row[f"holdup_{c}_t"] = ss.holdup_t(c)
