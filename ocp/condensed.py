@@ -91,6 +91,14 @@ and the compiled residual (``jit``; ``bench_mpc.py --skip-states --step-time``, 
 CPU 0.070 / 0.114 / 0.137 s against 0.086 / 0.138 / 0.172 s for the options before
 (Newton to 1e-9, the residual in CasADi's virtual machine), timed alternately, the same
 201 SQP iterations, every step converged, first moves within 6e-8 t/h.
+Since issue 21's third step-time session a warm step first solves one QP on the previous
+sample's prediction linearised to the new estimates (``linear_start``: the shifted start is
+far from the new optimum when the estimate has moved; that QP takes the large first step
+without a simulation): CPU 0.046 / 0.083 / 0.111 s (p50 / p95 / max) against 0.067 / 0.120 /
+0.162 s without it, timed alternately (load 2.1), 137 instead of 201 SQP iterations, every
+step converged, the merits within 8.6e-5 (below ``tol_decrease``), the first moves within
+0.024 t/h (the stopping rule's resolution: the controller without it moves its own by 0.027
+t/h when its test is tightened to 0.001 t/h).
 The SQP iteration itself (acceptance, watchdog, line search, limits, the step's outcome)
 is :mod:`ocp.sqp`, shared with :mod:`ocp.multistage`.
 
@@ -248,6 +256,14 @@ class CondensedOptions:
         compile per model, parameter set and machine (14-70 s on LKAB, by the load; the
         parameters are constants of the C: the multi-stage tree's hardness branches compile
         one library each).  Default False.
+    linear_start: at a warm sample (not with ``rti``), before the first prediction, one QP
+        on the previous sample's prediction linearised to the new state and disturbance
+        estimates (:meth:`ocp.prediction.HorizonPredictor.linearised`: a back-substitution
+        per step, no simulation) moves the first iterate; the SQP starts there with the same
+        tests (a failed QP or prediction there: from the shifted moves).  On the LKAB loop
+        137 instead of 201 SQP iterations and 2805 instead of 7374 residuals over the 72
+        steps, the CPU time per step about 31 % less, the merits within 8.6e-5 of the
+        controller without it (docs/mpc.md, "Step time").  Default True.
     """
 
     qp_solver: str = "qpoases"
