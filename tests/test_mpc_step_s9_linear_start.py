@@ -20,11 +20,11 @@ SETTINGS = {"horizon_min": 30, "feed_max_tph": 80, "feed_step_tph": 5, "max_fill
             "product_size_mm": 8.0, "substeps": 2}
 # the closed loop of tests/test_condensed_mpc.py (the P80 limit binds)
 SCENARIO = {"name": "small_ramp", "hours": 0.5, "sample_min": 5, "horizon_min": 30,
-                "share_start": 0.15, "share_end": 0.20, "ramp_start_h": 0.1, "ramp_end_h": 0.5,
-                "feed0_tph": 40, "feed_min_tph": 5, "feed_max_tph": 80, "feed_step_tph": 4,
-                "max_filling": 0.5, "p80_max_mm": 5.6, "mpc_backoff_filling": 0.01,
-                "mpc_backoff_p80_passing": 0.0,
-                "sigmas": {"power_kw": 0.5, "weight_t": 0.05, "p80_mm": 0.01}}
+            "share_start": 0.15, "share_end": 0.20, "ramp_start_h": 0.1, "ramp_end_h": 0.5,
+            "feed0_tph": 40, "feed_min_tph": 5, "feed_max_tph": 80, "feed_step_tph": 4,
+            "max_filling": 0.5, "p80_max_mm": 5.6, "mpc_backoff_filling": 0.01,
+            "mpc_backoff_p80_passing": 0.0,
+            "sigmas": {"power_kw": 0.5, "weight_t": 0.05, "p80_mm": 0.01}}
 
 
 @pytest.fixture(scope="module")
