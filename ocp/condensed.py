@@ -123,6 +123,7 @@ from gtmms_casadi.errors import InputError, SolverError
 from gtmms_casadi.mill import MillModel
 from gtmms_casadi.steady_state import SteadyStateSolver
 
+from .condensed_start import SampleStart
 from .controls import MV_NAMES, ManipulatedVariable
 from .mpc import CONSTRAINTS, MPCSettings, MPCStep
 from .prediction import NEWTON_REFRESH_RATIO, OUTPUTS, HorizonPredictor, Prediction  # noqa: F401 (re-exported)
@@ -353,7 +354,7 @@ class _QPStep:
     grad_l0: np.ndarray | None = None   # the Lagrangian's gradient at the QP's point
 
 
-class CondensedMPC(SQPProblem):
+class CondensedMPC(SampleStart, SQPProblem):
     """Condensed NMPC on feed rate (and optionally feed blend): the interface of
     :class:`ocp.mpc.FeedRateMPC` (constructor, :meth:`step` -> :class:`ocp.mpc.MPCStep`,
     :meth:`reset`, :meth:`describe`), solved by SQP on the moves (module docstring).
@@ -866,52 +867,6 @@ class CondensedMPC(SQPProblem):
         return self.predictor.run(x_hat, None, None, guess=guess, plan=plan,
                                   reuse=reuse if tol is not None else None, reuse_shift=shift,
                                   reuse_tol=tol or 0.0, carry=carry)
-
-    def _start(self, V, W, x_hat, d_hat, ctx):
-        """(V, prediction, QPs before it): the first iterate and its prediction - with
-        ``linear_start`` (a warm step, not real-time iteration) moved first by the QP of
-        :meth:`_linear_start`, and back at the shifted moves V if its prediction fails."""
-        o = self.options
-        if o.linear_start and not o.rti and W is not None:
-            V1, W1, n_lin = self._linear_start(V, W, x_hat, d_hat, ctx)
-            if n_lin:
-                try:
-                    return V1, self._first_prediction(V1, W1, x_hat, d_hat, ctx), n_lin
-                except SolverError:
-                    pass            # Newton failed at the moved start: from the shifted moves
-        return V, self._first_prediction(V, W, x_hat, d_hat, ctx), 0
-
-    def _linear_start(self, V, W, x_hat, d_hat, ctx):
-        """(V, W, QPs solved): the first iterate moved by a QP on the previous sample's
-        prediction linearised to the new state and disturbance estimates
-        (:meth:`HorizonPredictor.linearised`: no simulation), W its trajectory; (V, W, 0)
-        unchanged when there is no such prediction or the QP fails."""
-        prev = self._warm[2] if self._warm is not None else None
-        if prev is None:
-            return V, W, 0
-        plan = self._plan(V, ctx)
-        plan[:, 1] += d_hat
-        lin = self.predictor.linearised(prev, x_hat, plan)
-        if lin is None:
-            return V, W, 0
-        try:
-            q, _, _ = self._qp_solve(self._qp_data(V, lin, ctx), ctx, None)
-        except SolverError:
-            return V, W, 0
-        V1 = q[:self.nV]
-        return V1, lin.guess_at(self._per_sample_delta(V1, V, ctx)), 1
-
-    def _first_prediction(self, V, W, x_hat, d_hat, ctx) -> Prediction:
-        """The prediction at the first iterate, from the warm trajectory W if there is one
-        (and the LUs of the last sample's prediction, shifted by a sample)."""
-        last = self._warm[2] if (W is not None and self._warm is not None) else None
-        try:
-            return self._predict(V, x_hat, d_hat, ctx, W, last, self.settings.substeps,
-                                 self.options.carry_correction)
-        except SolverError:
-            if W is None:
-                raise
-            return self._predict(V, x_hat, d_hat, ctx, None)   # stale: start Newton afresh
 
     def _trial(self, run, Vt, base, Vb, mu, grad_l0, base_v=None):
         """(prediction, merit) at Vt, Newton from base's first-order guess about Vb; (None,

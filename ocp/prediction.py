@@ -276,42 +276,9 @@ class HorizonPredictor:
                           steps=steps, reused=sum(st.reused for st in steps))
 
     def linearised(self, prev: Prediction, x0, plan) -> Prediction | None:
-        """The prediction of ``plan`` from x0 (t) to first order about ``prev``, the previous
-        sample's prediction shifted by a sample: no Newton, no residual.
-
-        Each step is the step of ``prev`` it is shifted from (step i + substeps; the last
-        step for the rows past its horizon) linearised to the new previous state and inputs
-        (:meth:`~estimation.implicit_euler.NewtonStep.tangent`, one back-substitution with
-        that step's LU), so the state estimate's and the disturbance estimate's changes
-        and any change of the moves enter to first order; the outputs are evaluated at
-        those steps.  The sensitivities are ``prev``'s shifted by a sample (sample k's
-        response to move m is prev's of sample k + 1 to move m + 1; the last sample's
-        response is taken as prev's last sample's: the same lags).  None if ``prev`` lacks
-        the steps' data (a prediction without sensitivities).  Used for a first QP before
-        the first prediction of a sample (:class:`ocp.condensed.CondensedOptions`
-        ``linear_start``)."""
-        N, M, nv, nx = self.N, self.M, self.nv, self.nx
-        steps = prev.steps or []
-        if prev.dy is None or prev.dw is None or len(steps) != N * M or \
-                any(st.gv is None for st in steps):
-            return None
-        xp = np.asarray(x0, dtype=float) / self.xsc
-        W = np.empty((N * M, self.nw))
-        Y = np.empty((N, len(self.outputs)))
-        for k in range(N):
-            for j in range(M):
-                i = k * M + j
-                W[i] = np.maximum(steps[min(i + M, N * M - 1)].tangent(xp, plan[k]), 0.0)
-                xp = W[i, :nx]
-            Y[k] = self._y(W[i], plan[k])[0]
-        dY = np.zeros_like(prev.dy)
-        dW = np.zeros_like(prev.dw)
-        dY[:N - 1, :, :(N - 1) * nv] = prev.dy[1:, :, nv:]
-        dY[N - 1] = prev.dy[N - 1]
-        dW[:(N - 1) * M, :, :(N - 1) * nv] = prev.dw[M:, :, nv:]
-        dW[(N - 1) * M:] = prev.dw[(N - 1) * M:]
-        return Prediction(y=Y, dy=dY, w=W, dw=dW, newton_iterations=0, jacobians=0,
-                          max_residual=float("nan"))
+        """The prediction of ``plan`` from x0 to first order about ``prev`` (the previous
+        sample's, shifted by a sample): :func:`linearised_prediction`."""
+        return linearised_prediction(self, prev, x0, plan)
 
     def casadi_function(self, rootfinder: str = "newton") -> ca.Function:
         """The same prediction as one CasADi Function (feed[N], share[N], x0, guess) ->
@@ -348,3 +315,42 @@ class HorizonPredictor:
         return ca.Function("cmpc_prediction", [F, S, x0, Wg],
                            [ca.horzcat(*ys), ca.horzcat(*ws)],
                            ["feed", "share", "x0", "guess"], ["y", "w"])
+
+
+def linearised_prediction(pr: HorizonPredictor, prev: Prediction, x0, plan) -> Prediction | None:
+    """The prediction of ``plan`` from x0 (t) to first order about ``prev``, the previous
+    sample's prediction shifted by a sample: no Newton, no residual.
+
+    Each step is the step of ``prev`` it is shifted from (step i + substeps; the last
+    step for the rows past its horizon) linearised to the new previous state and inputs
+    (:meth:`~estimation.implicit_euler.NewtonStep.tangent`, one back-substitution with
+    that step's LU), so the state estimate's and the disturbance estimate's changes
+    and any change of the moves enter to first order; the outputs are evaluated at
+    those steps.  The sensitivities are ``prev``'s shifted by a sample (sample k's
+    response to move m is prev's of sample k + 1 to move m + 1; the last sample's
+    response is taken as prev's last sample's: the same lags).  None if ``prev`` lacks
+    the steps' data (a prediction without sensitivities).  Used for a first QP before
+    the first prediction of a sample (:class:`ocp.condensed.CondensedOptions`
+    ``linear_start``)."""
+    N, M, nv, nx = pr.N, pr.M, pr.nv, pr.nx
+    steps = prev.steps or []
+    if prev.dy is None or prev.dw is None or len(steps) != N * M or \
+            any(st.gv is None for st in steps):
+        return None
+    xp = np.asarray(x0, dtype=float) / pr.xsc
+    W = np.empty((N * M, pr.nw))
+    Y = np.empty((N, len(pr.outputs)))
+    for k in range(N):
+        for j in range(M):
+            i = k * M + j
+            W[i] = np.maximum(steps[min(i + M, N * M - 1)].tangent(xp, plan[k]), 0.0)
+            xp = W[i, :nx]
+        Y[k] = pr._y(W[i], plan[k])[0]
+    dY = np.zeros_like(prev.dy)
+    dW = np.zeros_like(prev.dw)
+    dY[:N - 1, :, :(N - 1) * nv] = prev.dy[1:, :, nv:]
+    dY[N - 1] = prev.dy[N - 1]
+    dW[:(N - 1) * M, :, :(N - 1) * nv] = prev.dw[M:, :, nv:]
+    dW[(N - 1) * M:] = prev.dw[(N - 1) * M:]
+    return Prediction(y=Y, dy=dY, w=W, dw=dW, newton_iterations=0, jacobians=0,
+                      max_residual=float("nan"))
