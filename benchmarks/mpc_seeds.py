@@ -31,41 +31,72 @@ from gtmms_casadi.mill import MillModel  # noqa: E402
 from ocp.closed_loop import run_study  # noqa: E402
 from ocp.scenario import resolve_scenario  # noqa: E402
 
+#: The hardness study's paired tree over share and hardness (examples/scenarios/
+#: hardness_ramp.toml before session 9).
+_TREE = {"robust_share_offsets": [-0.04, 0.0, 0.04],
+         "robust_hardness_offsets": [-0.03, 0.0, 0.03], "robust_tree": "paired"}
+
 #: Named MPC variants: scenario keys changed from the scenario's own ("scenario": none).
+#: Each states the keys it measures, so that it means the same whatever the file ships.
 VARIANTS = {
     "scenario": {},
-    # the nominal controller: no tree, the EKF without a hardness state
+    # the nominal controller: no tree, the EKF without a hardness state (the rule on the
+    # filtered covariance, as measured before session 9)
     "nominal": {"robust_share_offsets": None, "robust_hardness_offsets": None,
-                "ekf_hardness_noise": 0.0},
+                "ekf_hardness_noise": 0.0, "backoff_covariance": "filtered"},
     # the nominal controller with the hand-tuned back-offs of silicate_ramp
     "nominal-fixed": {"robust_share_offsets": None, "robust_hardness_offsets": None,
                       "ekf_hardness_noise": 0.0, "backoff_rule": "fixed",
                       "mpc_backoff_filling": 0.01, "mpc_backoff_p80_passing": 0.01},
-    # a tree over the share only
+    # a tree over the share only (filtered covariance)
     "share-tree": {"robust_share_offsets": [-0.04, 0.0, 0.04],
                    "robust_hardness_offsets": None, "robust_tree": "product",
-                   "ekf_hardness_noise": 0.0},
-    # the scenario's tree, the EKF without a hardness state (the tree centred on 1)
-    "tree": {"ekf_hardness_noise": 0.0},
-    # the scenario's tree with the EKF's hardness estimate
-    "tree-ekf-hardness": {"ekf_hardness_noise": 0.05},
-    # the nominal controller acting on the EKF's hardness estimate
+                   "ekf_hardness_noise": 0.0, "backoff_covariance": "filtered"},
+    # the paired tree over share and hardness, the EKF without a hardness state (the tree
+    # centred on 1; filtered covariance)
+    "tree": {**_TREE, "ekf_hardness_noise": 0.0, "backoff_covariance": "filtered"},
+    # the paired tree with the EKF's hardness estimate, the rule on the filtered covariance:
+    # hardness_ramp.toml as shipped before session 9
+    "tree-ekf-hardness": {**_TREE, "ekf_hardness_noise": 0.05,
+                          "backoff_covariance": "filtered"},
+    # the nominal controller acting on the EKF's hardness estimate (filtered covariance)
     "nominal-ekf-hardness": {"robust_share_offsets": None, "robust_hardness_offsets": None,
-                             "ekf_hardness_noise": 0.05},
-    # the scenario's controller with the EKF's P80 output bias (docs/mpc.md: tried on the
+                             "ekf_hardness_noise": 0.05, "backoff_covariance": "filtered"},
+    # the session-8 controller with the EKF's P80 output bias (docs/mpc.md: tried on the
     # hardness study, seeds 4 and 6)
-    "p80-bias": {"ekf_p80_bias_noise": 0.05},
-    # the scenario's controller with less hold-up process noise in the EKF
-    "ekf-state-0.02": {"ekf_state_noise": 0.02},
-    # the covariance rule on the EKF's filtered P_k|k (the rule before session 9)
-    "filtered": {"backoff_covariance": "filtered", "robust_offsets_rule": "fixed"},
-    # the covariance rule on the one-sample-ahead P_k+1|k, the tree's offsets fixed
-    "predicted": {"backoff_covariance": "predicted", "robust_offsets_rule": "fixed"},
-    # the tree sized by the EKF (+-z sigma of share and hardness), the rule on P_k|k
-    "spread": {"backoff_covariance": "filtered", "robust_offsets_rule": "covariance"},
+    "p80-bias": {**_TREE, "ekf_hardness_noise": 0.05, "backoff_covariance": "filtered",
+                 "ekf_p80_bias_noise": 0.05},
+    # the session-8 controller with less hold-up process noise in the EKF
+    "ekf-state-0.02": {**_TREE, "ekf_hardness_noise": 0.05, "backoff_covariance": "filtered",
+                       "ekf_state_noise": 0.02},
+    # the paired tree, the rule on the one-sample-ahead P_k+1|k
+    "predicted": {**_TREE, "ekf_hardness_noise": 0.05, "backoff_covariance": "predicted",
+                  "robust_offsets_rule": "fixed"},
+    # the paired tree sized by the EKF (+-z sigma of share and hardness), the rule on P_k|k
+    "spread": {**_TREE, "ekf_hardness_noise": 0.05, "backoff_covariance": "filtered",
+               "robust_offsets_rule": "covariance"},
     # both from the one-sample-ahead prediction
-    "predicted-spread": {"backoff_covariance": "predicted",
+    "predicted-spread": {**_TREE, "ekf_hardness_noise": 0.05,
+                         "backoff_covariance": "predicted",
                          "robust_offsets_rule": "covariance"},
+    # the tree, P_k+1|k, less hold-up process noise in the EKF
+    "predicted-state-0.02": {**_TREE, "ekf_hardness_noise": 0.05,
+                             "backoff_covariance": "predicted", "ekf_state_noise": 0.02},
+    # no tree: the nominal controller on the EKF's hardness estimate, the rule on P_k+1|k
+    "nominal-predicted": {"robust_share_offsets": None, "robust_hardness_offsets": None,
+                          "ekf_hardness_noise": 0.05, "backoff_covariance": "predicted",
+                          "robust_offsets_rule": "fixed"},
+    # as nominal-predicted, the EKF without the hardness state (hardness_ramp.toml as
+    # shipped since session 9)
+    "nominal-predicted-no-hardness": {"robust_share_offsets": None,
+                                      "robust_hardness_offsets": None,
+                                      "ekf_hardness_noise": 0.0,
+                                      "backoff_covariance": "predicted",
+                                      "robust_offsets_rule": "fixed"},
+    # any scenario: no fixed back-off, the covariance rule on P_k+1|k (the coarse-model
+    # study, issue 21 item 5)
+    "rule-predicted": {"backoff_rule": "covariance", "backoff_covariance": "predicted",
+                       "mpc_backoff_filling": 0.0, "mpc_backoff_p80_passing": 0.0},
 }
 
 #: Trends summarised per MPC run in the JSON (median over the samples after the first).
