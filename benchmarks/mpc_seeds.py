@@ -93,6 +93,14 @@ VARIANTS = {
                                       "ekf_hardness_noise": 0.0,
                                       "backoff_covariance": "predicted",
                                       "robust_offsets_rule": "fixed"},
+    # the shipped hardness_ramp controller acting on the EKF's share estimate unfiltered
+    # (the estimate the rule's covariance describes)
+    "nominal-predicted-unfiltered": {"robust_share_offsets": None,
+                                     "robust_hardness_offsets": None,
+                                     "ekf_hardness_noise": 0.0,
+                                     "backoff_covariance": "predicted",
+                                     "robust_offsets_rule": "fixed",
+                                     "disturbance_filter_min": 0.0},
     # any scenario: no fixed back-off, the covariance rule on P_k+1|k (the coarse-model
     # study, issue 21 item 5)
     "rule-predicted": {"backoff_rule": "covariance", "backoff_covariance": "predicted",

@@ -136,3 +136,28 @@ def test_the_predicted_rule_tightens_more_and_the_tree_follows_the_estimate(smal
     assert mpc.offsets.max() == pytest.approx(2.0 * np.sqrt(P1[n, n]))
     assert mpc.hardness_offsets.max() == pytest.approx(2.0 * np.sqrt(P1[n + 1, n + 1])
                                                        / est.hardness)
+
+
+def test_every_seed_study_variant_is_a_valid_hardness_study():
+    """benchmarks/mpc_seeds.py's variants name scenario keys; each must give a valid
+    scenario on the shipped hardness study (a typo or a dropped key fails here, not after
+    minutes of closed loop), and the shipped file is the variant the docs call shipped."""
+    import importlib.util
+    from pathlib import Path
+
+    from gtmms_casadi.config import load_config
+    from ocp.scenario import resolve_scenario
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("mpc_seeds",
+                                                  root / "benchmarks" / "mpc_seeds.py")
+    seeds = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(seeds)
+    cfg = load_config(str(root / "examples" / "lkab_ka2.toml"))
+    sc = resolve_scenario(str(root / "examples" / "scenarios" / "hardness_ramp.toml"), cfg)
+    for name, keys in seeds.VARIANTS.items():
+        assert sc.with_(**keys) is not None, name
+    shipped = sc.with_(**seeds.VARIANTS["nominal-predicted-no-hardness"])
+    assert shipped == sc
+    assert sc.backoff_rule == "covariance" and sc.backoff_covariance == "predicted"
+    assert sc.mpc_backoff_filling == 0.0 and sc.mpc_backoff_p80_passing == 0.0
