@@ -124,6 +124,36 @@ class EstimatorStep:
     outcome: StepOutcome | None = None
 
 
+def _augmented_transition(A, Bd, n_aug: int, n_dyn: int, sample_h: float) -> np.ndarray:
+    """Phi = expm([A B_d; 0 0] T): the transition over one sample T (h) of the augmented state
+    (n hold-ups, then the n_aug - n disturbances, of which the first ``n_dyn`` enter the
+    dynamics through B_d; the P80 bias, if any, does not: its column stays zero)."""
+    n = A.shape[0]
+    aug = np.zeros((n_aug, n_aug))
+    aug[:n, :n] = A
+    aug[:n, n:n + n_dyn] = Bd.reshape(n, n_dyn)
+    return expm(aug * sample_h)
+
+
+def _predicted_covariance(self, feed_tph: float, planned_share: float,
+                          samples: int = 1) -> np.ndarray:
+    """P_{k+j|k} = Phi P_{k+j-1|k} Phi^T + Q for j = 1..``samples`` from the filtered
+    P_{k|k} (the covariance of the augmented state one or more samples ahead, before the
+    next measurement), Phi = expm([A B_d; 0 0] T) linearised at the current estimate
+    and the inputs in force (feed t/h, planned share): the spread of the state at the
+    sample where the move about to be chosen first acts, the filter's own prediction
+    step (:meth:`ExtendedKalmanFilter.predict`) without moving the estimate (the filter's
+    method ``predicted_covariance``; ``self`` the filter).  The share's and the hardness'
+    random walks grow it by q^2 T per sample (Q)."""
+    if not isinstance(samples, (int, np.integer)) or samples < 1:
+        raise InputError(f"samples: an integer >= 1, got {samples!r}")
+    Phi = self._transition(feed_tph, self._share(planned_share))
+    P = self.P
+    for _ in range(int(samples)):
+        P = Phi @ P @ Phi.T + self.Q
+    return P
+
+
 class ExtendedKalmanFilter:
     """EKF of the hold-up state and the feed-share disturbance (see the module docstring).
 
@@ -307,15 +337,9 @@ class ExtendedKalmanFilter:
         return float(np.clip(planned_share + self.d, 0.0, 1.0))
 
     def _transition(self, feed_tph: float, share: float) -> np.ndarray:
-        """Phi = expm([A B_d; 0 0] T), the augmented state's transition over one sample T,
-        linearised at the current estimate and the inputs (feed t/h, share)."""
+        """Phi over one sample at the current estimate (:func:`_augmented_transition`)."""
         A, Bd = self._state_jacobians(self.x, feed_tph, share)
-        n, nd = self.nx, self.P.shape[0] - self.nx
-        aug = np.zeros((n + nd, n + nd))
-        aug[:n, :n] = A
-        # the P80 bias does not enter the dynamics: its column stays zero
-        aug[:n, n:n + self.n_dyn] = Bd.reshape(n, self.n_dyn)
-        return expm(aug * self.sample_h)
+        return _augmented_transition(A, Bd, self.P.shape[0], self.n_dyn, self.sample_h)
 
     def predict(self, feed_tph: float, planned_share: float):
         """Propagate estimate and covariance over one sample at the applied inputs."""
@@ -327,22 +351,7 @@ class ExtendedKalmanFilter:
         self.x, _ = self.simulator.step(self.x, u, self.p_now, self.sample_h)
         self.P = Phi @ self.P @ Phi.T + self.Q
 
-    def predicted_covariance(self, feed_tph: float, planned_share: float,
-                             samples: int = 1) -> np.ndarray:
-        """P_{k+j|k} = Phi P_{k+j-1|k} Phi^T + Q for j = 1..``samples`` from the filtered
-        P_{k|k} (the covariance of the augmented state one or more samples ahead, before the
-        next measurement), Phi = expm([A B_d; 0 0] T) linearised at the current estimate
-        and the inputs in force (feed t/h, planned share): the spread of the state at the
-        sample where the move about to be chosen first acts, the filter's own prediction
-        step (:meth:`predict`) without moving the estimate.  The share's and the hardness'
-        random walks grow it by q^2 T per sample (Q)."""
-        if not isinstance(samples, (int, np.integer)) or samples < 1:
-            raise InputError(f"samples: an integer >= 1, got {samples!r}")
-        Phi = self._transition(feed_tph, self._share(planned_share))
-        P = self.P
-        for _ in range(int(samples)):
-            P = Phi @ P @ Phi.T + self.Q
-        return P
+    predicted_covariance = _predicted_covariance
 
     def update(self, y, feed_tph: float, planned_share: float):
         """Correct estimate and covariance with a measurement y (order of MEASUREMENTS)."""
