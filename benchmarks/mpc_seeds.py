@@ -11,6 +11,13 @@ of the controller buys is measured on the same noise draws.  Prints, per control
 and the worst over the seeds of the mean throughput and of the violation time, and how many
 seeds met every limit; then each MPC variant's margin over the best PI that meets the limits,
 seed by seed, and whether it met every limit and beat that PI on every seed.
+
+With the PI meeting the limits among the baselines, also the best PI that meets the limits
+on every seed with one tuning (:func:`one_pi_for_every_seed`: the largest of the seeds' own
+back-offs, raised by the search's tolerance until every seed meets every limit), as an
+operator would set it without knowing the draw: each MPC variant's mean over the seeds is
+compared with that PI's mean (issue 21 item 4).  The per-seed PI is searched on its own
+noise draw, which no operator can do: it bounds the PI from above.
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ import numpy as np  # noqa: E402
 
 from gtmms_casadi.config import load_config  # noqa: E402
 from gtmms_casadi.mill import MillModel  # noqa: E402
-from ocp.closed_loop import run_study  # noqa: E402
+from ocp.closed_loop import ClosedLoop, run_study  # noqa: E402
 from ocp.scenario import resolve_scenario  # noqa: E402
 
 #: The hardness study's paired tree over share and hardness (examples/scenarios/
@@ -157,6 +164,57 @@ def _margins(rows: dict, seeds: list) -> dict:
     return out
 
 
+#: Name of the one-tuning PI baseline in the tables.
+ONE_PI = "PI meeting limits on every seed (one back-off)"
+#: Step (filling) by which its back-off is raised while a seed still violates a limit: the
+#: per-seed search's tolerance (ClosedLoop.pi_meeting_limits).
+ONE_PI_STEP = 0.0025
+
+
+def one_pi_for_every_seed(plant, scenarios: dict, backoffs: dict) -> tuple[float, dict]:
+    """(back-off, {seed: PI run metrics}) of the best PI with one weight set-point for every
+    seed: from the largest per-seed back-off (``backoffs``, the per-seed searches'), raised
+    by ONE_PI_STEP until the PI meets every limit on every seed (the filling's set-point
+    stays above 0.10)."""
+    backoff = max(backoffs.values())
+    while True:
+        runs = {seed: ClosedLoop(plant, sc).run("pi", pi_backoff=backoff).metrics
+                for seed, sc in scenarios.items()}
+        if all(m["meets_limits"] for m in runs.values()):
+            return backoff, runs
+        nxt = backoff + ONE_PI_STEP
+        if next(iter(scenarios.values())).max_filling - nxt < 0.10:
+            return backoff, runs
+        backoff = nxt
+
+
+def _one_pi_report(plant, scenarios, backoffs, rows) -> dict | None:
+    """Runs :func:`one_pi_for_every_seed`, adds its rows and prints each MPC variant's mean
+    over the seeds against it; the summary for the JSON (None without the searches)."""
+    if not backoffs or len(backoffs) != len(scenarios):
+        return None
+    backoff, runs = one_pi_for_every_seed(plant, scenarios, backoffs)
+    rows[ONE_PI] = [{"seed": seed, **m} for seed, m in runs.items()]
+    pi_mean = float(np.mean([m["mean_throughput_tph"] for m in runs.values()]))
+    pi_ok = all(m["meets_limits"] for m in runs.values())
+    print(f"{ONE_PI}: back-off {backoff:.4f} (the seeds' own: "
+          + ", ".join(f"{b:.4f}" for b in backoffs.values())
+          + f"), {pi_mean:.1f} t/h mean over the seeds, meets every limit on every seed: "
+          f"{'yes' if pi_ok else 'no'}")
+    out = {"backoff_filling": backoff, "mean_throughput_tph": pi_mean,
+           "meets_limits_on_every_seed": pi_ok, "mpc": {}}
+    for name, rs in rows.items():
+        if not name.startswith("MPC"):
+            continue
+        mean = float(np.mean([r["mean_throughput_tph"] for r in rs]))
+        ok = all(r["meets_limits"] for r in rs)
+        print(f"{name}: {mean:.1f} t/h mean over the seeds, {100 * (mean / pi_mean - 1):+.2f} % "
+              f"against {ONE_PI}; zero violation on every seed: {'yes' if ok else 'no'}")
+        out["mpc"][name] = {"mean_throughput_tph": mean, "margin_percent":
+                            100 * (mean / pi_mean - 1), "zero_violation_every_seed": ok}
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("config", nargs="?", default="examples/lkab_ka2.toml")
@@ -176,13 +234,18 @@ def main(argv=None) -> int:
     baselines = () if args.baselines == "none" else tuple(args.baselines.split(","))
     plant = MillModel(load_config(args.config))
     rows: dict[str, list[dict]] = {}
+    scenarios, backoffs = {}, {}
     for seed in seeds:
         t0 = time.perf_counter()
         sc = resolve_scenario(args.scenario, plant.config, hours=args.hours)
-        sc = sc.with_(seed=seed)
+        sc = scenarios[seed] = sc.with_(seed=seed)
         metrics = {}
         if baselines:
-            metrics.update(run_study(plant, sc, controllers=baselines)["metrics"])
+            study = run_study(plant, sc, controllers=baselines)
+            metrics.update(study["metrics"])
+            found = (study.get("pi_search") or {}).get("backoff_filling")
+            if found is not None:
+                backoffs[seed] = float(found)
         for v in variants:
             st = run_study(plant, sc.with_(**VARIANTS[v]), controllers=("mpc",))
             metrics[f"MPC+EKF [{v}]"] = {**st["metrics"]["MPC+EKF"],
@@ -190,6 +253,8 @@ def main(argv=None) -> int:
         for name, m in metrics.items():
             rows.setdefault(name, []).append({"seed": seed, **m})
         print(_seed_line(seed, time.perf_counter() - t0, metrics), flush=True)
+    one_pi = _one_pi_report(plant, scenarios, backoffs, rows) \
+        if "pi_meeting_limits" in baselines else None
     _table(rows, f"{args.scenario}, seeds {seeds}")
     margins = _margins(rows, seeds)
     for name, ms in margins.items():
@@ -203,7 +268,8 @@ def main(argv=None) -> int:
         with open(args.json, "w") as fh:
             json.dump({"scenario": args.scenario, "seeds": seeds, "variants":
                        {v: VARIANTS[v] for v in variants}, "runs": rows,
-                       "mpc_margin_percent": margins}, fh, indent=2, default=float)
+                       "mpc_margin_percent": margins, "one_pi_for_every_seed": one_pi},
+                      fh, indent=2, default=float)
     return 0
 
 
