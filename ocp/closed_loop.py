@@ -171,15 +171,29 @@ class ClosedLoop:
         self.sim = Simulator(plant, {"abstol": 1e-7, "reltol": 1e-7})
         self.ss_solver = SteadyStateSolver(plant)
         with interruptible("the initial steady state"):
-            self.x0 = self.ss_solver.solve(self._u(self.feed0, sc.share_start), self.p).x
+            self.x0 = self.ss_solver.solve(self.inputs(self.feed0, sc.share_start), self.p).x
         from estimation.kalman import measurement_function
 
         self._h = measurement_function(plant, self.p)
 
-    def _u(self, feed, share, model=None, speed=None, water=None):
+    def inputs(self, feed, share, model=None, speed=None, water=None) -> np.ndarray:
+        """The input vector of ``model`` (default the plant) at a feed (t/h) and share, the
+        speed and water ratio the scenario's unless given."""
         return model_inputs(model or self.plant, feed, share, self.component,
                             water_ratio=self.water_ratio if water is None else water,
                             speed=self.speed if speed is None else speed)
+
+    def start_mpc_run(self, mpc, estimator: str = "ekf", mhe_horizon: int = 6):
+        """The estimator of an MPC run from the loop's start (the plant's state, feed and
+        share), with the MPC and the run's own state reset: the disturbance filter, the
+        output bias, the covariance rule's gradients and last tightening, the tree's spread.
+        What :meth:`run` does first, and the online controller (:mod:`online.controller`)."""
+        est = self._estimator(mpc.model, estimator, mhe_horizon, self.x0, self.feed0,
+                              self.sc.share_start)
+        mpc.reset()
+        self._d_filtered = self._bias = None
+        self._sigma_fn, self._last_backoff, self._last_spread = {}, None, None
+        return est
 
     def p_at(self, t_h: float) -> np.ndarray:
         """The plant's parameters at t_h (h): the config's, with E_top (kWh/t) of the
@@ -190,7 +204,7 @@ class ClosedLoop:
         return p
 
     def truth(self, x, feed, share, speed=None, water=None, p=None) -> dict:
-        o = self.plant.evaluate_outputs(x, self._u(feed, share, speed=speed, water=water),
+        o = self.plant.evaluate_outputs(x, self.inputs(feed, share, speed=speed, water=water),
                                         self.p if p is None else p)
         out = {"filling": float(o["filling"]), "power_kw": float(o["power_kw"]),
                "weight_t": float(np.sum(o["holdup_t"])),
@@ -209,7 +223,7 @@ class ClosedLoop:
             sc = self.sc
             step = 0.05 * self.feed0
             t = np.linspace(0.0, 8.0, 97)   # long enough for the slow (coarse rock) mode
-            res = self.sim.run(t, inputs=self._u(self.feed0 + step, sc.share_start), x0=self.x0,
+            res = self.sim.run(t, inputs=self.inputs(self.feed0 + step, sc.share_start), x0=self.x0,
                                p=self.p)
             self.fopdt = fit_fopdt(t, res.holdup_t(), step, theta_h=self.dt_h)
             self._pi_gains = simc_tuning(self.fopdt)
@@ -226,7 +240,7 @@ class ClosedLoop:
         def solve(feed, guess):
             # Ctrl-C is a KeyboardInterrupt, not "no steady state at this feed"
             with interruptible("the PI set-point's steady state"):
-                return self.ss_solver.solve(self._u(feed, sc.share_start), self.p,
+                return self.ss_solver.solve(self.inputs(feed, sc.share_start), self.p,
                                             guess=guess, diagnose=False)
 
         caches = self.__dict__.setdefault("_ss_caches", {})
@@ -308,14 +322,14 @@ class ClosedLoop:
         if kind not in CONTROLLERS:
             raise InputError(f"controller must be one of {CONTROLLERS}, got {kind!r}")
         if kind == "ipopt":
-            settings = self._ipopt_settings(options, settings)
+            settings = _ipopt_settings(options, settings)
         model = model or controller_model_of(self.plant, sc.controller_model)
         if kind != "ipopt" and "mill_limits" not in settings:
             # a circuit's other mills: held by the condensed controllers (and multi-stage)
             settings = {**settings, "mill_limits": held_mill_limits(self.mill_limits)}
         s = sc.mpc_settings(max_power_kw=self.max_power, component=self.component, **settings)
         with interruptible("the MPC's reference steady state"):
-            ref = SteadyStateSolver(model).solve(self._u(self.feed0, sc.share_start, model))
+            ref = SteadyStateSolver(model).solve(self.inputs(self.feed0, sc.share_start, model))
         if kind == "ipopt":
             for key in ("robust_share_offsets", "robust_hardness_offsets"):
                 if getattr(sc, key):
@@ -349,25 +363,6 @@ class ClosedLoop:
                                      model, sc.hardness_components))
         return CondensedMPC(model, s, reference=ref, options=opts)
 
-    @staticmethod
-    def _ipopt_settings(options: dict, settings: dict) -> dict:
-        """The IPOPT controller's settings for the condensed controllers' options: the
-        deadline as IPOPT's max_wall_time; anything else refused."""
-        options = dict(options)
-        limit = options.pop("time_limit_s", None)
-        if options.pop("accept_unconverged", False):
-            raise InputError("accept_unconverged (--apply-unconverged): the IPOPT controller "
-                             "applies only solves its acceptance rule accepts; use controller "
-                             "'condensed'")
-        if options:
-            raise InputError(f"controller 'ipopt': the condensed controller's options "
-                             f"{sorted(options)} do not apply")
-        if limit is None:
-            return settings
-        ipopt = dict(settings.get("ipopt_options") or {})
-        ipopt["ipopt.max_wall_time"] = float(limit)
-        return {**settings, "ipopt_options": ipopt}
-
     def run(self, controller: str = "mpc", mpc=None,
             estimator: str = "ekf", mhe_horizon: int = 6,
             pi_backoff: float | None = None) -> ClosedLoopResult:
@@ -384,11 +379,7 @@ class ClosedLoop:
             if estimator == "mhe" and {"speed", "water"} & set(mpc.settings.manipulated):
                 raise InputError("estimator 'mhe' assumes the configured speed and water; "
                                  "with speed or water manipulated use the EKF")
-            est = self._estimator(mpc.model, estimator, mhe_horizon, self.x0, self.feed0,
-                                  sc.share_start)
-            mpc.reset()
-            self._d_filtered = self._bias = None
-            self._sigma_fn, self._last_backoff, self._last_spread = {}, None, None
+            est = self.start_mpc_run(mpc, estimator, mhe_horizon)
         else:
             pi = self.tune_pi(pi_backoff)
         name = f"MPC+{estimator.upper()}" if controller == "mpc" else "PI"
@@ -458,7 +449,7 @@ class ClosedLoop:
                     break
                 feed_before = feed
                 if mpc is not None:
-                    (feed, planned, speed, water), soft, solved = self._mpc_move(
+                    (feed, planned, speed, water), soft, solved = self.mpc_move(
                         mpc, est, t, (feed, planned, speed, water), lower, log, y_meas)
                     tr["share_used"].append(planned + self._d_used)
                 else:
@@ -467,7 +458,7 @@ class ClosedLoop:
                     if sc.mode == "availability":
                         planned = lower        # the operator draws all the soft ore there is
                 tr["soft_violation"].append(bool(soft))
-                x = self._plant_step(x, self._u(feed, sc.share_at(t) if sc.mode == "disturbance"
+                x = self.plant_step(x, self.inputs(feed, sc.share_at(t) if sc.mode == "disturbance"
                                                 else planned, speed=speed, water=water),
                                      t, name, p_true)
                 t = (k + 1) * self.dt_h
@@ -496,10 +487,10 @@ class ClosedLoop:
             return cache[id(cm)]
         sc = self.sc
         target = float(np.sum(self.plant.evaluate_outputs(
-            self.x0, self._u(self.feed0, sc.share_start), self.p)["holdup_t"]))
+            self.x0, self.inputs(self.feed0, sc.share_start), self.p)["holdup_t"]))
         idx = hardness_parameter_index(cm, sc.hardness_components)
         solver = SteadyStateSolver(cm)
-        u = self._u(self.feed0, sc.share_start, cm)
+        u = self.inputs(self.feed0, sc.share_start, cm)
         lo, hi = HARDNESS_RANGE
 
         def excess(h):
@@ -534,7 +525,7 @@ class ClosedLoop:
         p0 = with_hardness(mpc_p(cm), hardness_parameter_index(cm, sc.hardness_components), h0)
         with interruptible("the estimator's initial steady state"):
             x_hat0 = (x if cm is self.plant and h0 == 1.0 else
-                      SteadyStateSolver(cm).solve(self._u(feed, planned, cm), p0).x)
+                      SteadyStateSolver(cm).solve(self.inputs(feed, planned, cm), p0).x)
         if kind == "ekf":
             extra = ({"p80_bias_noise": sc.ekf_p80_bias_noise}
                      if sc.ekf_p80_bias_noise > 0 else {})
@@ -582,7 +573,7 @@ class ClosedLoop:
         scales with the measured weight (filling x W_measured / W_model)."""
         sc, cm = self.sc, mpc.model
         feed, planned, speed, water = applied
-        u = self._u(feed, float(np.clip(planned + est.d, 0.0, 1.0)), cm, speed, water)
+        u = self.inputs(feed, float(np.clip(planned + est.d, 0.0, 1.0)), cm, speed, water)
         # the model's outputs at the estimate (its hardness too, when the filter has one)
         p = with_hardness(mpc_p(cm), getattr(est, "hardness_index", self.hardness_index),
                           getattr(est, "hardness", 1.0))
@@ -609,7 +600,7 @@ class ClosedLoop:
         cm = mpc.model
         p = with_hardness(mpc_p(cm), getattr(est, "hardness_index", self.hardness_index),
                           getattr(est, "hardness", 1.0))
-        u = self._u(feed, float(np.clip(planned + est.d, 0.0, 1.0)), cm, speed, water)
+        u = self.inputs(feed, float(np.clip(planned + est.d, 0.0, 1.0)), cm, speed, water)
         return float(cm.evaluate_outputs(est.x, u, p)["filling"])
 
     def _rule_covariance(self, est, applied) -> np.ndarray:
@@ -694,7 +685,7 @@ class ClosedLoop:
             est.p80_bias = b
         return float(y_b[1] - y_0[1])
 
-    def _mpc_move(self, mpc, est, t, applied, lower, log: "_RunLog", y_meas=None):
+    def mpc_move(self, mpc, est, t, applied, lower, log: "_RunLog", y_meas=None):
         """((feed, planned share, speed, water), soft violation, note) of the MPC's move for
         the next sample from the inputs ``applied`` in the last one.  The step's outcome is
         recorded (``log.steps``); a step not applied (failed, or unconverged without
@@ -767,7 +758,7 @@ class ClosedLoop:
         mpc.spread_offsets(*spread)
         self._last_spread = spread
 
-    def _plant_step(self, x, u, t, name, p=None):
+    def plant_step(self, x, u, t, name, p=None):
         """The plant over one sample at inputs u and parameters p (the true hardness at the
         sample's start; default the initial); its hold-ups checked by Simulator.step (as
         Simulator.run checks them), never clamped."""
@@ -959,6 +950,25 @@ def compute_metrics(tr: dict, dt_h: float, max_filling: float, max_power_kw: flo
                            "rms_error": float(np.sqrt(np.mean((y - setpoint) ** 2))),
                            "mean_error": float(np.mean(y - setpoint))}
     return out
+
+
+def _ipopt_settings(options: dict, settings: dict) -> dict:
+    """The IPOPT controller's settings for the condensed controllers' options: the
+    deadline as IPOPT's max_wall_time; anything else refused."""
+    options = dict(options)
+    limit = options.pop("time_limit_s", None)
+    if options.pop("accept_unconverged", False):
+        raise InputError("accept_unconverged (--apply-unconverged): the IPOPT controller "
+                         "applies only solves its acceptance rule accepts; use controller "
+                         "'condensed'")
+    if options:
+        raise InputError(f"controller 'ipopt': the condensed controller's options "
+                         f"{sorted(options)} do not apply")
+    if limit is None:
+        return settings
+    ipopt = dict(settings.get("ipopt_options") or {})
+    ipopt["ipopt.max_wall_time"] = float(limit)
+    return {**settings, "ipopt_options": ipopt}
 
 
 def run_study(plant: MillModel, scenario: Scenario, *,

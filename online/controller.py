@@ -164,12 +164,8 @@ class OnlineController:
             raise InputError("--estimator mhe assumes the configured speed and water; with "
                              "speed or water manipulated use the EKF")
         self.kind = estimator
-        # as ClosedLoop.run starts an MPC run
-        self.est = loop._estimator(self.mpc.model, estimator, mhe_horizon, loop.x0,
-                                   loop.feed0, self.sc.share_start)
-        self.mpc.reset()
-        loop._d_filtered = loop._bias = None
-        loop._sigma_fn, loop._last_backoff = {}, None
+        # as ClosedLoop.run starts an MPC run (the run's state reset with it)
+        self.est = loop.start_mpc_run(self.mpc, estimator, mhe_horizon)
         from ocp.closed_loop import _RunLog
 
         self.log = _RunLog()
@@ -284,7 +280,7 @@ class OnlineController:
         """The estimates at this sample: the controller model's outputs at the estimate."""
         est, cm, inp = self.est, self.mpc.model, s.inputs
         share = float(np.clip(inp["share"] + est.d, 0.0, 1.0))
-        u = self.loop._u(inp["feed_rate"], share, cm, inp["speed"], inp["water"])
+        u = self.loop.inputs(inp["feed_rate"], share, cm, inp["speed"], inp["water"])
         p = est.p_now if hasattr(est, "p_now") else self.mpc.p
         o = cm.evaluate_outputs(est.x, u, p)
         return {"filling": float(o["filling"]), "holdup_t": float(np.sum(o["holdup_t"])),
@@ -344,7 +340,7 @@ class OnlineController:
         inp = s.inputs
         applied = (inp["feed_rate"], inp["share"], inp["speed"], inp["water"])
         lower = self.sc.share_at(s.t_h) if self.sc.mode == "availability" else None
-        (feed, planned, speed, water), soft, note = self.loop._mpc_move(
+        (feed, planned, speed, water), soft, note = self.loop.mpc_move(
             self.mpc, self.est, s.t_h, applied, lower, self.log,
             y if used.all() else None)
         held = bool(self.log.steps and self.log.steps[-1]["held"])

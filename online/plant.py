@@ -161,7 +161,7 @@ class VirtualPlant:
         #: the set-points in force (model units)
         self.setpoints = {"feed_rate": loop.feed0, "share": sc.share_start,
                           "speed": loop.speed, "water": loop.water_ratio}
-        o = loop.plant.evaluate_outputs(loop.x0, loop._u(loop.feed0, sc.share_start), loop.p)
+        o = loop.plant.evaluate_outputs(loop.x0, loop.inputs(loop.feed0, sc.share_start), loop.p)
         self.has_sump = "sump_volume_m3" in o and np.size(o["sump_volume_m3"]) > 0
 
     def true_share(self, t_h: float) -> float:
@@ -194,7 +194,7 @@ class VirtualPlant:
             return None
         st, sp = self.state, self.setpoints
         o = self.loop.plant.evaluate_outputs(
-            st.x, self.loop._u(sp["feed_rate"], self.true_share(t), speed=sp["speed"],
+            st.x, self.loop.inputs(sp["feed_rate"], self.true_share(t), speed=sp["speed"],
                                water=sp["water"]), self.loop.p_at(t))
         return float(np.sum(o["sump_volume_m3"]))
 
@@ -202,9 +202,9 @@ class VirtualPlant:
         """The plant over one sample at the set-points in force (the closed loop's step)."""
         st, sp = self.state, self.setpoints
         t = st.t_h
-        u = self.loop._u(sp["feed_rate"], self.true_share(t), speed=sp["speed"],
+        u = self.loop.inputs(sp["feed_rate"], self.true_share(t), speed=sp["speed"],
                          water=sp["water"])
-        st.x = self.loop._plant_step(st.x, u, t, "virtual plant", self.loop.p_at(t))
+        st.x = self.loop.plant_step(st.x, u, t, "virtual plant", self.loop.p_at(t))
         st.k += 1
         st.t_h = st.k * self.loop.dt_h
 

@@ -14,7 +14,7 @@ from gtmms_casadi.config import parse_config
 from gtmms_casadi.errors import SolverError
 from gtmms_casadi.mill import MillModel
 from gtmms_casadi.steady_state import SteadyStateSolver
-from ocp.closed_loop import ClosedLoop, Scenario
+from ocp.closed_loop import ClosedLoop, Scenario, _ipopt_settings
 from ocp.mpc import MPCSettings
 from ocp.multistage import MultiStageMPC
 from estimation.toml_writer import dump_toml
@@ -165,10 +165,10 @@ def test_gtmms_mpc_refuses_a_bad_deadline(files, capsys, value):
 def test_the_ipopt_controller_takes_the_deadline_and_refuses_unconverged_moves():
     from gtmms_casadi.errors import InputError
 
-    s = ClosedLoop._ipopt_settings({"time_limit_s": 2.5}, {})
+    s = _ipopt_settings({"time_limit_s": 2.5}, {})
     assert s["ipopt_options"]["ipopt.max_wall_time"] == 2.5
-    assert ClosedLoop._ipopt_settings({"accept_unconverged": False}, {}) == {}
+    assert _ipopt_settings({"accept_unconverged": False}, {}) == {}
     with pytest.raises(InputError, match="accept_unconverged"):
-        ClosedLoop._ipopt_settings({"accept_unconverged": True}, {})
+        _ipopt_settings({"accept_unconverged": True}, {})
     with pytest.raises(InputError, match="max_iter"):
-        ClosedLoop._ipopt_settings({"max_iter": 3}, {})
+        _ipopt_settings({"max_iter": 3}, {})

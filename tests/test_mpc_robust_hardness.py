@@ -90,9 +90,9 @@ def test_the_plant_applies_the_hardness_the_controller_does_not_know(small):
     assert w_hard[1] == pytest.approx(w_soft[1], rel=1e-6)    # before the step
     assert not np.allclose(w_hard[3:], w_soft[3:], rtol=1e-6)  # the plant saw it
     # the same inputs on harder ore break less: the plant's load rises faster
-    u = loop._u(40.0, 0.15)
-    x_soft = loop._plant_step(loop.x0, u, 0.0, "test", loop.p_at(0.0))
-    x_hard = loop._plant_step(loop.x0, u, 0.2, "test", loop.p_at(0.2))
+    u = loop.inputs(40.0, 0.15)
+    x_soft = loop.plant_step(loop.x0, u, 0.0, "test", loop.p_at(0.0))
+    x_hard = loop.plant_step(loop.x0, u, 0.2, "test", loop.p_at(0.2))
     assert np.sum(x_hard) > np.sum(x_soft) + 1e-3
 
 

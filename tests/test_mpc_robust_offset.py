@@ -116,7 +116,7 @@ def test_the_controller_model_is_calibrated_to_the_plants_weight(small):
     est = loop._estimator(m, "ekf", 6, loop.x0, loop.feed0, 0.15)
     assert est.hardness == h
     p = with_hardness(m.parameter_values(), hardness_parameter_index(m), h)
-    u = loop._u(loop.feed0, 0.15)
+    u = loop.inputs(loop.feed0, 0.15)
     w_est = float(np.sum(m.evaluate_outputs(est.x, u, p)["holdup_t"]))
     w_plant = float(np.sum(m.evaluate_outputs(loop.x0, u, loop.p)["holdup_t"]))
     assert w_est == pytest.approx(w_plant, abs=0.02)
@@ -141,7 +141,7 @@ def test_the_coarse_lkab_model_is_calibrated_to_the_full_ones_weight():
     h = loop.calibrated_hardness(cm)
     assert 1.10 < h < 1.20
     p = with_hardness(cm.parameter_values(), hardness_parameter_index(cm, ["silicate"]), h)
-    w = SteadyStateSolver(cm).solve(loop._u(loop.feed0, sc.share_start, cm), p).holdup_t()
-    w_plant = float(np.sum(plant.evaluate_outputs(loop.x0, loop._u(loop.feed0, 0.14),
+    w = SteadyStateSolver(cm).solve(loop.inputs(loop.feed0, sc.share_start, cm), p).holdup_t()
+    w_plant = float(np.sum(plant.evaluate_outputs(loop.x0, loop.inputs(loop.feed0, 0.14),
                                                   loop.p)["holdup_t"]))
     assert w == pytest.approx(w_plant, rel=1e-4)

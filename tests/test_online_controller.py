@@ -39,13 +39,13 @@ def test_a_move_outside_the_limits_is_refused_not_clamped(loop, monkeypatch):
     assert "outside [5, 80]" in ctrl.check_move({**inputs, "feed_rate": 81.0},
                                                      {**inputs, "feed_rate": 79.0})
     assert ctrl.check_move({**inputs, "feed_rate": 43.0}, inputs) == ""
-    real = loop._mpc_move
+    real = loop.mpc_move
 
     def too_far(mpc, est, t, applied, *a, **kw):       # an MPC that asks for too much
         moves, soft, note = real(mpc, est, t, applied, *a, **kw)
         return (applied[0] + 10.0, *moves[1:]), soft, note
 
-    monkeypatch.setattr(loop, "_mpc_move", too_far)
+    monkeypatch.setattr(loop, "mpc_move", too_far)
     d = ctrl.step(_sample(plant))
     assert not d.write and d.status == "held" and "move refused" in d.reason
     assert d.move["feed_rate"] == plant.setpoints["feed_rate"]     # the one in force
