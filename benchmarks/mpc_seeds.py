@@ -3,6 +3,7 @@
     OPENBLAS_NUM_THREADS=1 python benchmarks/mpc_seeds.py [CONFIG] [--scenario NAME|FILE]
         [--seeds 1,2,3,4] [--hours H] [--variants scenario,nominal,...]
         [--baselines pi,pi_meeting_limits|none] [--json OUT.json]
+    python benchmarks/mpc_seeds.py [CONFIG] --scenario NAME|FILE --combine A.json,B.json
 
 Per seed, the baselines (the plain PI and the PI meeting the limits,
 :meth:`ocp.closed_loop.ClosedLoop.pi_meeting_limits`) are run once, and then the MPC+EKF once
@@ -215,24 +216,8 @@ def _one_pi_report(plant, scenarios, backoffs, rows) -> dict | None:
     return out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("config", nargs="?", default="examples/lkab_ka2.toml")
-    ap.add_argument("--scenario", default="silicate_ramp")
-    ap.add_argument("--seeds", default="1,2,3,4")
-    ap.add_argument("--hours", type=float)
-    ap.add_argument("--variants", default="scenario",
-                    help=f"comma-separated MPC variants, of {sorted(VARIANTS)}")
-    ap.add_argument("--baselines", default="pi,pi_meeting_limits")
-    ap.add_argument("--json")
-    args = ap.parse_args(argv)
-    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
-    unknown = [v for v in variants if v not in VARIANTS]
-    if unknown:
-        ap.error(f"--variants: unknown {unknown}; choose from {sorted(VARIANTS)}")
-    baselines = () if args.baselines == "none" else tuple(args.baselines.split(","))
-    plant = MillModel(load_config(args.config))
+def _run_seeds(plant, args, seeds, variants, baselines):
+    """(rows by controller, scenarios by seed, the per-seed PI back-offs) of the study."""
     rows: dict[str, list[dict]] = {}
     scenarios, backoffs = {}, {}
     for seed in seeds:
@@ -253,6 +238,59 @@ def main(argv=None) -> int:
         for name, m in metrics.items():
             rows.setdefault(name, []).append({"seed": seed, **m})
         print(_seed_line(seed, time.perf_counter() - t0, metrics), flush=True)
+    return rows, scenarios, backoffs
+
+
+def _combined(plant, args, paths):
+    """(rows, scenarios, back-offs, seeds, variants) of earlier runs' JSON files (--combine):
+    the same scenario, disjoint seeds (the rows of the one-tuning PI are recomputed)."""
+    rows, backoffs, seeds, variants = {}, {}, [], {}
+    for path in paths:
+        with open(path) as fh:
+            d = json.load(fh)
+        if d["scenario"] != args.scenario:
+            raise SystemExit(f"--combine: {path} is scenario {d['scenario']!r}, not "
+                             f"{args.scenario!r}")
+        seeds += d["seeds"]
+        variants.update(d["variants"])
+        backoffs.update({int(k): float(v) for k, v in d.get("pi_backoff_by_seed", {}).items()})
+        for name, rs in d["runs"].items():
+            if name != ONE_PI:
+                rows.setdefault(name, []).extend(rs)
+    if len(set(seeds)) != len(seeds):
+        raise SystemExit(f"--combine: a seed appears twice ({sorted(seeds)})")
+    base = resolve_scenario(args.scenario, plant.config, hours=args.hours)
+    return rows, {s: base.with_(seed=s) for s in seeds}, backoffs, seeds, variants
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("config", nargs="?", default="examples/lkab_ka2.toml")
+    ap.add_argument("--scenario", default="silicate_ramp")
+    ap.add_argument("--seeds", default="1,2,3,4")
+    ap.add_argument("--hours", type=float)
+    ap.add_argument("--variants", default="scenario",
+                    help=f"comma-separated MPC variants, of {sorted(VARIANTS)}")
+    ap.add_argument("--baselines", default="pi,pi_meeting_limits")
+    ap.add_argument("--combine", help="comma-separated --json files of runs on other seeds "
+                    "(the same scenario): their rows together, and the one-tuning PI over "
+                    "all their seeds; no MPC run")
+    ap.add_argument("--json")
+    args = ap.parse_args(argv)
+    plant = MillModel(load_config(args.config))
+    if args.combine:
+        rows, scenarios, backoffs, seeds, variant_keys = _combined(
+            plant, args, [p for p in args.combine.split(",") if p.strip()])
+        baselines = ("pi_meeting_limits",) if backoffs else ()
+    else:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+        variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+        unknown = [v for v in variants if v not in VARIANTS]
+        if unknown:
+            ap.error(f"--variants: unknown {unknown}; choose from {sorted(VARIANTS)}")
+        baselines = () if args.baselines == "none" else tuple(args.baselines.split(","))
+        variant_keys = {v: VARIANTS[v] for v in variants}
+        rows, scenarios, backoffs = _run_seeds(plant, args, seeds, variants, baselines)
     one_pi = _one_pi_report(plant, scenarios, backoffs, rows) \
         if "pi_meeting_limits" in baselines else None
     _table(rows, f"{args.scenario}, seeds {seeds}")
@@ -266,8 +304,8 @@ def main(argv=None) -> int:
               f"seed: {'yes' if beats else 'no'}")
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"scenario": args.scenario, "seeds": seeds, "variants":
-                       {v: VARIANTS[v] for v in variants}, "runs": rows,
+            json.dump({"scenario": args.scenario, "seeds": seeds, "variants": variant_keys,
+                       "runs": rows, "pi_backoff_by_seed": backoffs,
                        "mpc_margin_percent": margins, "one_pi_for_every_seed": one_pi},
                       fh, indent=2, default=float)
     return 0
