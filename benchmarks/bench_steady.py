@@ -19,6 +19,7 @@ import argparse  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 
+import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
@@ -36,7 +37,8 @@ CONFIGS = ["examples/lkab_ka2_fitted.toml"]
 
 def parts(model, solver, reps: int) -> None:
     """Where a cold Newton solve spends its time (CPU, medians): the guess, one residual,
-    one Jacobian, one factorisation, the acceptance checks (outputs, domain)."""
+    one Jacobian, one factorisation, the acceptance checks (outputs, domain); and one
+    evaluation of IPOPT's constraint Jacobian as it is now and as CasADi differentiated it."""
     u, p = model.inputs(), model.parameter_values()
     ss = solver.solve(u, p)
     w = np.concatenate([ss.x, ss.z])
@@ -47,6 +49,15 @@ def parts(model, solver, reps: int) -> None:
            "factorisation": lambda: _factorise(jac),
            "outputs + domain": lambda: (model.evaluate_outputs(ss.x, u, p),
                                         model.check_domain(ss.x, u, p))}
+    # IPOPT's constraint Jacobian: the structured one it is handed (SteadyStateSolver._nlpsol)
+    # against CasADi's own differentiation of the same NLP (the IPOPT path before issue 24)
+    scale = np.maximum(np.abs(w), solver.scale_floor(u))
+    nlp_args = (w / scale, np.concatenate([u, p, scale]))
+    jac_now = solver.solver.get_function("nlp_jac_g")
+    before = ca.nlpsol("steady_state_before", "ipopt", solver._nlp[0], solver.options)
+    jac_before = before.get_function("nlp_jac_g")
+    fns["IPOPT's NLP Jacobian, structured"] = lambda: jac_now(*nlp_args)
+    fns["IPOPT's NLP Jacobian, CasADi AD (before)"] = lambda: jac_before(*nlp_args)
     times = alternate_cpu(fns, reps)
     lu = _factorise(jac)
     print(f"one cold Newton solve: {ss.iterations} iterations; Jacobian {jac.shape[0]} rows, "
