@@ -435,7 +435,8 @@ class SteadyStateSolver(SteadyStateGuess, SteadyStateDiagnosis):
         (:class:`~gtmms_casadi.steady_newton.LiftedSystem`), handed to IPOPT through
         nlpsol's function cache.  CasADi's own Jacobian of the NLP differentiates the
         residual's call by forward sweeps (the residual's custom Jacobian is not used
-        there): 7 ms a Jacobian on LKAB against 1.9 ms, the same numbers to 1e-13."""
+        there): about 3x slower on LKAB (``benchmarks/bench_steady.py`` times both), the
+        same matrix (tests/test_steady_ipopt_jacobian.py)."""
         model, L, nx, nz = self.model, self.model.layout, self.nx, self.nz
         w_hat = ca.MX.sym("w", nx + nz)
         scale = ca.MX.sym("scale", nx + nz)
