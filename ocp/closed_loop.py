@@ -223,8 +223,8 @@ class ClosedLoop:
             sc = self.sc
             step = 0.05 * self.feed0
             t = np.linspace(0.0, 8.0, 97)   # long enough for the slow (coarse rock) mode
-            res = self.sim.run(t, inputs=self.inputs(self.feed0 + step, sc.share_start), x0=self.x0,
-                               p=self.p)
+            res = self.sim.run(t, inputs=self.inputs(self.feed0 + step, sc.share_start),
+                               x0=self.x0, p=self.p)
             self.fopdt = fit_fopdt(t, res.holdup_t(), step, theta_h=self.dt_h)
             self._pi_gains = simc_tuning(self.fopdt)
         return self._pi_gains
@@ -458,9 +458,9 @@ class ClosedLoop:
                     if sc.mode == "availability":
                         planned = lower        # the operator draws all the soft ore there is
                 tr["soft_violation"].append(bool(soft))
-                x = self.plant_step(x, self.inputs(feed, sc.share_at(t) if sc.mode == "disturbance"
-                                                else planned, speed=speed, water=water),
-                                     t, name, p_true)
+                fed_share = sc.share_at(t) if sc.mode == "disturbance" else planned
+                x = self.plant_step(x, self.inputs(feed, fed_share, speed=speed, water=water),
+                                    t, name, p_true)
                 t = (k + 1) * self.dt_h
                 bar.set_postfix_str(f"{solved}, feed {feed:.0f} t/h ({feed - feed_before:+.1f})",
                                     refresh=False)

@@ -13,6 +13,7 @@ from gtmms_casadi.backend import exp, fmin
 from gtmms_casadi.config import load_config
 from gtmms_casadi.mill import MillModel
 from gtmms_casadi.sizes import SizeClasses
+from jacobian_checks import assert_same_jacobian
 
 NEW = FourDAppearance._coarser_below_parent
 
@@ -130,24 +131,12 @@ def test_chain_rule_jacobian_equals_ad(path, ratio, lkab):
     1e-12 of each row's largest entry (entries that are sums of cancelling terms differ in
     their last digits either way), with the same sparsity, at perturbed steady states; and
     its graph is smaller (LKAB fitted: by a quarter at least; before: the same graph)."""
-    from gtmms_casadi.steady_state import SteadyStateSolver
     model = lkab if path.endswith("fitted.toml") else MillModel(load_config(path))
     ad, chain = _ad_jacobian(model), model.dae_jacobian
     assert chain.n_instructions() < ratio * ad.n_instructions()
     for k in range(4):
         assert chain.sparsity_out(k) == ad.sparsity_out(k)
-    x0 = np.asarray(SteadyStateSolver(model).solve().x, dtype=float)
-    u, p = model.inputs(), model.parameter_values()
-    rng = np.random.default_rng(3)
-    for _ in range(3):
-        x = x0 * np.exp(rng.normal(0.0, 0.3, x0.size))
-        z = np.asarray(model.aggregates(x, u, p).full()).ravel()
-        z = z * np.exp(rng.normal(0.0, 0.05, z.size))
-        for a, b in zip(ad(x, z, u, p), chain(x, z, u, p)):
-            a, b = a.full(), b.full()
-            assert np.all(np.isfinite(b))
-            row = np.abs(a).max(axis=1, keepdims=True)
-            assert np.all(np.abs(b - a) <= 1e-12 * row)
+    assert_same_jacobian(model, ad, chain, seed=3, spread=0.3, draws=3)
 
 
 @pytest.mark.parametrize("config", ["examples/ball_mill_cyclone.toml",

@@ -7,12 +7,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from gtmms_casadi.config import load_config
 from gtmms_casadi.mill import MillModel
-from gtmms_casadi.steady_state import SteadyStateSolver
+from jacobian_checks import assert_same_jacobian
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
@@ -31,15 +30,4 @@ def test_circuit_jacobian_equals_ad(name, ratio):
     for k in range(4):
         assert chain.sparsity_out(k) == ad.sparsity_out(k), (name, chain.name_out(k))
     assert chain.n_instructions() < ratio * ad.n_instructions()
-    x0 = np.asarray(SteadyStateSolver(model).solve().x, dtype=float)
-    u, p = model.inputs(), model.parameter_values()
-    rng = np.random.default_rng(5)
-    for _ in range(2):
-        x = x0 * np.exp(rng.normal(0.0, 0.2, x0.size))
-        z = np.asarray(model.aggregates(x, u, p).full()).ravel()
-        z = z * np.exp(rng.normal(0.0, 0.05, z.size))
-        for a, b in zip(ad(x, z, u, p), chain(x, z, u, p)):
-            a, b = a.full(), b.full()
-            assert np.all(np.isfinite(b))
-            row = np.abs(a).max(axis=1, keepdims=True)
-            assert np.all(np.abs(b - a) <= 1e-12 * row)
+    assert_same_jacobian(model, ad, chain, seed=5, spread=0.2, draws=2)

@@ -167,16 +167,15 @@ def resolve_keys(spec: SweepSpec, model) -> ScenarioMap:
     leaves = config_leaves(cfg)
     params = model.parameters
     inputs = {**INPUT_KEYS, **{f"feed.blend.{c}": "blend" for c in model.components}}
+    # the speed of each mill after the first: an entry of u too (``unit_speed``)
     unit_speeds = {u.speed_key: u for u in getattr(model, "mill_units", ())}
-    inputs.update({k: "unit_speeds" for k in unit_speeds})
     roles = {}
     for v in spec.varied:
         for key in v.keys:
-            roles[key] = _role(key, v, cfg, leaves, params, inputs, spec.job["kind"], model)
-            if key in unit_speeds:
-                unit = unit_speeds[key]
-                roles[key] = KeyRole(key=key, role="input", base=float(unit.speed_fraction),
-                                     unit=unit.name)
+            unit = unit_speeds.get(key)
+            roles[key] = (KeyRole(key=key, role="input", base=float(unit.speed_fraction),
+                                  unit=unit.name) if unit is not None else
+                          _role(key, v, cfg, leaves, params, inputs, spec.job["kind"], model))
     return ScenarioMap(varied=spec.varied, roles=roles)
 
 
@@ -200,9 +199,7 @@ def _role(key, v: Varied, cfg, leaves, params, inputs, job_kind, model=None) -> 
     return KeyRole(key=key, role=role, base=base)
 
 
-def _input_base(key: str, cfg) -> float | None:
-    if key.startswith("flowsheet.units."):
-        return None          # a mill unit's speed: its unit's (resolve_keys)
+def _input_base(key: str, cfg) -> float:
     if key.startswith("feed.blend."):
         return float(cfg.feed["blend"][key.removeprefix("feed.blend.")])
     if key == "mill.speed_fraction":
