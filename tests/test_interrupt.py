@@ -12,6 +12,7 @@ the results file) rather than sleeping, bound each wait by minutes only to catch
 print the seconds from SIGINT to exit (``pytest -s`` shows them)."""
 
 import json
+import logging
 import os
 import re
 import signal
@@ -153,6 +154,67 @@ def test_ctrl_c_to_the_process_group_during_a_sweep(tmp_path):
     assert "Dask Worker process" not in err
     assert 0 < _rows(out) < 4000
 
+
+
+class _Records(logging.Handler):
+    def __init__(self):
+        super().__init__()
+        self.records = []
+
+    def emit(self, record):
+        self.records.append(record)
+
+
+def _interrupt_sync_before_its_coroutine_starts(monkeypatch) -> list[logging.LogRecord]:
+    """Ctrl-C inside ``distributed.utils.sync`` before its coroutine has run (what the
+    sweep test above meets now and then under load), made certain: the wait raises at
+    once.  Returns what the event loop logged to ``tornado.application``."""
+    import distributed.utils as du
+
+    class InterruptedEvent(threading.Event):
+        def wait(self, timeout=None):
+            raise KeyboardInterrupt
+
+    seen = _Records()
+    log = logging.getLogger("tornado.application")
+    log.addHandler(seen)
+    runner = du.LoopRunner(asynchronous=False)
+    runner.start()
+    try:
+        async def work():
+            return 1
+
+        with monkeypatch.context() as m:
+            m.setattr(du.threading, "Event", InterruptedEvent)
+            with pytest.raises(KeyboardInterrupt):
+                du.sync(runner.loop, work)
+        time.sleep(0.5)                 # the loop thread runs the scheduled cancel
+    finally:
+        runner.stop()
+        log.removeHandler(seen)
+    return seen.records
+
+
+def test_dask_sync_cancel_race_leaves_no_traceback(monkeypatch):
+    """distributed's ``sync`` schedules a ``cancel`` that reads ``future`` before it is
+    assigned when the interrupt comes first; the loop logs that NameError after the
+    driver's "interrupted".  The sweep's client drops exactly that record."""
+    from gtmms_casadi.sweep.dispatch import _drop_sync_cancel_race
+
+    log = logging.getLogger("tornado.application")
+    log.removeFilter(_drop_sync_cancel_race)
+    unfiltered = _interrupt_sync_before_its_coroutine_starts(monkeypatch)
+    if not any(isinstance(r.exc_info and r.exc_info[1], NameError) for r in unfiltered):
+        pytest.skip("this distributed has no sync/cancel race to filter")
+    log.addFilter(_drop_sync_cancel_race)
+    try:
+        assert _interrupt_sync_before_its_coroutine_starts(monkeypatch) == []
+        other = logging.LogRecord("tornado.application", logging.ERROR, __file__, 1,
+                                  "Exception in callback", None, (NameError, NameError("x"),
+                                                                  None))
+        assert _drop_sync_cancel_race(other)          # any other error still shows
+    finally:
+        log.removeFilter(_drop_sync_cancel_race)
 
 # ---------------------------------------------------------------- in-process, per solver
 def _sigint_after(seconds: float) -> threading.Timer:

@@ -52,6 +52,7 @@ def dask_client(scheduler: str | None = None, workers: int | None = None,
     ``workers`` processes (default: the cores); closed on exit."""
     from distributed import Client, LocalCluster
 
+    logging.getLogger("tornado.application").addFilter(_drop_sync_cancel_race)
     if scheduler:
         try:
             client = Client(scheduler, timeout=timeout)
@@ -88,6 +89,25 @@ class IgnoreSigint(WorkerPlugin):
     def setup(self, worker) -> None:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _drop_sync_cancel_race(record: logging.LogRecord) -> bool:
+    """Logging filter for ``tornado.application``: drop the one traceback a Ctrl-C can leave.
+
+    When the interrupt lands inside ``distributed.utils.sync`` before its coroutine has
+    started, the ``cancel`` callback it schedules reads a variable not yet assigned, and
+    the event loop thread logs that ``NameError`` ("cannot access free variable 'future'")
+    to the terminal after the driver's "interrupted".  Nothing was left running: the
+    coroutine it would cancel had not begun.  Every other record passes."""
+    exc = record.exc_info[1] if record.exc_info else None
+    if not isinstance(exc, NameError) or "future" not in str(exc):
+        return True
+    tb = exc.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    code = tb.tb_frame.f_code if tb is not None else None
+    return not (code is not None and code.co_name == "cancel"
+                and code.co_filename.replace("\\", "/").endswith("distributed/utils.py"))
 
 
 def _close_quietly(client, cluster) -> None:
