@@ -167,8 +167,9 @@ class _Records(logging.Handler):
 
 def _interrupt_sync_before_its_coroutine_starts(monkeypatch) -> list[logging.LogRecord]:
     """Ctrl-C inside ``distributed.utils.sync`` before its coroutine has run (what the
-    sweep test above meets now and then under load), made certain: the wait raises at
-    once.  Returns what the event loop logged to ``tornado.application``."""
+    sweep test above meets now and then under load), made certain: the event loop is held
+    busy until the wait has raised, so ``sync``'s coroutine and then its ``cancel`` run in
+    that order.  Returns what the event loop logged to ``tornado.application``."""
     import distributed.utils as du
 
     class InterruptedEvent(threading.Event):
@@ -184,10 +185,13 @@ def _interrupt_sync_before_its_coroutine_starts(monkeypatch) -> list[logging.Log
         async def work():
             return 1
 
+        released = threading.Event()
+        runner.loop.add_callback(lambda: released.wait(HANG_S))
         with monkeypatch.context() as m:
             m.setattr(du.threading, "Event", InterruptedEvent)
             with pytest.raises(KeyboardInterrupt):
                 du.sync(runner.loop, work)
+        released.set()
         time.sleep(0.5)                 # the loop thread runs the scheduled cancel
     finally:
         runner.stop()
