@@ -4,16 +4,20 @@ The model's lifted semi-explicit DAE (``MillModel.dae``: alg = z - aggregates(x,
 integrated by IDAS (variable-order BDF, sparse LU) with piecewise-constant inputs.  The
 iteration matrix's blocks are the model's structured Jacobian (``MillModel.dae_jacobian``,
 assembled from the rate terms, exact), not CasADi's automatic differentiation of the residual:
-equal to rounding, and built in ~1 s where AD took ~9 s on LKAB (benchmarks/bench_simulate.py).  Each stretch of constant inputs is integrated across all of its
+equal to rounding, and built in ~1 s where AD took ~9 s on LKAB
+(benchmarks/bench_simulate.py).  Each stretch of constant inputs is integrated across all of its
 output times in one IDAS call (IDAS steps past the output times and interpolates), so IDAS is
 restarted only where an input changes.
 
 Every start is consistent: z0 = aggregates(x0, u, p) solves the algebraic equations for any
-x0.  From a loaded mill IDACalcIC adds dx/dt(0); from a (nearly) empty mill, where its Newton
-iteration does not converge (the lifted Jacobian has entries of ~1e8 /h there), IDAS starts
-from dx/dt = 0 with a very short first step, whose implicit-Euler corrector brings dx/dt to
-the model's value.  No substituted-ODE Jacobian (98 % dense) is built on this path; CVODES
-on the substituted ODE (``MillModel.ode``) remains available as ``method="cvodes"``.
+x0.  From a loaded mill IDACalcIC adds dx/dt(0), and the first step is the one implicit
+Euler's local error allows at the tolerance (:func:`first_step`: about half of a restart's
+Jacobians went to IDAS doubling its own, much shorter, first step); from a (nearly) empty
+mill, where its Newton iteration does not converge (the lifted Jacobian has entries of
+~1e8 /h there), IDAS starts from dx/dt = 0 with a very short first step, whose implicit-Euler
+corrector brings dx/dt to the model's value.  No substituted-ODE Jacobian (98 % dense) is
+built on this path; CVODES on the substituted ODE (``MillModel.ode``) remains available as
+``method="cvodes"``.
 
 One fallback, and only one: from a loaded mill whose IDACalcIC does not converge (a mill
 with little hold-up, above :data:`NEARLY_EMPTY_T`), the stretch is integrated again with
@@ -77,13 +81,20 @@ METHOD_DEFAULTS = {
 
 #: How IDAS starts, by the hold-up of the initial state.  z0 = aggregates(x0) is consistent
 #: for any x0; dx/dt(0) is what differs.  From a loaded mill IDACalcIC computes it (one
-#: Newton iteration) and IDAS picks its own first step.  From a (nearly) empty mill IDACalcIC
+#: Newton iteration) and the first step is implicit Euler's for the tolerance
+#: (:func:`first_step`; IDAS's own is far shorter).  From a (nearly) empty mill IDACalcIC
 #: does not converge (Jacobian entries ~1e8 /h), so IDAS starts from dx/dt = 0 with a first
 #: step short enough that its implicit-Euler corrector makes dx/dt consistent.
 IDAS_STARTS = {
     "calc_ic": {"calc_ic": True},
     "short_first_step": {"calc_ic": False},
 }
+#: From a loaded mill (calc_ic), the first step is the one whose implicit-Euler local error
+#: h^2/2 |d2x/dt2| is this fraction of the error test's bound (:func:`first_step`), rounded
+#: down to a half decade so that a few integrators serve every start (each is cached).
+FIRST_STEP_SAFETY = 0.25
+#: Half decades per decade of the first-step buckets (:func:`first_step`).
+FIRST_STEP_BUCKETS_PER_DECADE = 2
 #: Below this solids hold-up (t) a start is "short_first_step".
 NEARLY_EMPTY_T = 1e-2
 #: The short first step as a fraction of abstol x the integration interval: its error
@@ -383,27 +394,76 @@ class _Engine:
             raise _option_error(exc, plugin, user_options) from exc
         self.functions = {name: first.get_function(name) for name in first.get_function()
                           if name != "dae"}   # "dae" is the oracle itself, not a cached function
-        self.grids[(start, "uniform", 1)] = first
+        self.grids[(start, None, "uniform", 1)] = first
 
-    def integrator(self, start: str, tau: np.ndarray):
-        """The integrator with outputs at normalised times tau (increasing, tau[-1] = 1)."""
+    def integrator(self, start: str, tau: np.ndarray, step0: float | None = None):
+        """The integrator with outputs at normalised times tau (increasing, tau[-1] = 1);
+        ``step0``: its first step (normalised), default the start's."""
         n = tau.size
         uniform = np.allclose(tau, np.arange(1, n + 1) / n, rtol=0.0, atol=1e-12)
-        key = (start, "uniform", n) if uniform else (start, *tau.tolist())
+        key = (start, step0, "uniform", n) if uniform else (start, step0, *tau.tolist())
         f = self.grids.get(key)
         if f is None:
             grid = np.arange(1, n + 1) / n if uniform else tau.copy()
             grid[-1] = 1.0
+            opts = {**self.starts[start], "cache": self.functions}
+            if step0 is not None:
+                opts["step0"] = step0
             with interruptible(f"building the {self.plugin.upper()} integrator"):
                 f = ca.integrator(f"mill_{self.plugin}_{start}_{n}", self.plugin, self.dae,
-                                  0.0, grid.tolist(), {**self.starts[start],
-                                                       "cache": self.functions})
+                                  0.0, grid.tolist(), opts)
             if len(self.grids) >= MAX_CACHED_GRIDS:   # forget the grid used longest ago
                 del self.grids[next(iter(self.grids))]
             self.grids[key] = f
         else:   # most recently used last
             self.grids[key] = self.grids.pop(key)
         return f
+
+
+def first_step(dae_f: ca.Function, model: MillModel, x0, z0, u, p, span_h: float,
+               tau_max: float, options: dict) -> float | None:
+    """IDAS's first step from a loaded mill (normalised time), or None to leave it to IDAS.
+
+    IDAS starts at order 1 with h0 = 0.5 / |dx/dt|_w (the WRMS norm of its error test,
+    weights 1 / (reltol |x| + abstol)): a step over which the state moves half the
+    tolerance, far shorter than the implicit-Euler step the error test would accept, so
+    IDAS spends its first dozen steps and Jacobians doubling h (on LKAB at 1e-7 over a
+    5-min control sample, 15 Jacobians of 30 steps).  The first step is set instead from the
+    local error of implicit Euler, h^2/2 |d2x/dt2|_w = :data:`FIRST_STEP_SAFETY` (the
+    second-derivative starting step of Hairer, Norsett and Wanner, Solving Ordinary
+    Differential Equations I, 2nd ed., Springer 1993, sec. II.4), with d2x/dt2 = J dx/dt by
+    one directional difference of the residual ``dae_f`` (CasADi's ``daeF`` of the
+    normalised DAE over ``span_h`` hours: its ode output is dx/dtau).  The step is rounded
+    down to a half decade (a few integrators, each built once, serve every start), kept
+    within the first output time ``tau_max``, and never shorter than IDAS's own (None:
+    IDAS's own is longer, or the residual is not finite there; IDAS then starts as it
+    would and reports what fails).  Its error test still decides every step, this one
+    included."""
+    par = np.concatenate([u, p, [span_h]])
+    rtol, atol = float(options.get("reltol", 1e-9)), float(options.get("abstol", 1e-9))
+    weights = 1.0 / (rtol * np.abs(x0) + atol)
+
+    def rate(x, z):
+        return np.asarray(dae_f(x=x, z=z, p=par)["ode"], dtype=float).ravel()
+
+    def wrms(v):
+        return float(np.sqrt(np.mean((v * weights) ** 2)))
+
+    xdot = rate(x0, z0)
+    speed = float(np.max(np.abs(xdot))) if xdot.size else 0.0
+    if not (np.all(np.isfinite(xdot)) and speed > 0.0):
+        return None
+    d = 1e-7 * max(float(np.max(np.abs(x0))), 1.0) / speed
+    x1 = x0 + d * xdot
+    xddot = (rate(x1, np.asarray(model.aggregates(x1, u, p), dtype=float).ravel()) - xdot) / d
+    curvature = wrms(xddot)
+    if not np.isfinite(curvature):
+        return None
+    h = np.sqrt(2.0 * FIRST_STEP_SAFETY / curvature) if curvature > 0.0 else np.inf
+    h = min(h, float(tau_max))
+    k = np.floor(FIRST_STEP_BUCKETS_PER_DECADE * np.log10(h))
+    h = 10.0 ** (k / FIRST_STEP_BUCKETS_PER_DECADE)
+    return float(h) if h > 0.5 / wrms(xdot) else None
 
 
 def _option_error(exc: RuntimeError, plugin: str, user_options: dict) -> Exception:
@@ -554,8 +614,12 @@ class Simulator:
         args["z0"] = self.model.aggregates(x0, u, p)
         if float(np.sum(self.model.layout.holdup_array(x0))) >= NEARLY_EMPTY_T:
             record["start"] = "calc_ic"
+            step0 = None if "step0" in self._user_options else \
+                first_step(eng.functions["daeF"], self.model, x0, args["z0"], u, p, span,
+                           tau[0], self.options)
+            record["first_step_h"] = None if step0 is None else step0 * span
             try:
-                return self._call(eng.integrator("calc_ic", tau), args, times)
+                return self._call(eng.integrator("calc_ic", tau, step0), args, times)
             except SolverError as exc:
                 # the one fallback: IDACalcIC (the consistent start from a loaded mill) did
                 # not converge; an interrupt never gets here (it is a KeyboardInterrupt)

@@ -218,3 +218,59 @@ def test_jit_gives_the_same_trajectory_and_caches_the_library(model, sim, tmp_pa
     assert [r["cached"] for r in again.jit_libraries] == [True, True]
     t = np.linspace(0.0, 1.0, 3)
     assert rel(again.run(t).x, sim.run(t).x) < 1e-12
+
+
+# ------------------------------------------------- the first step from a loaded mill
+def _loaded(model):
+    return Simulator(model).run(hours=2.0, points=2).final_state
+
+
+def test_first_step_from_the_second_derivative(model, monkeypatch):
+    """From a loaded mill after an input change the first step is set by implicit Euler's
+    local error (longer than IDAS's own, so fewer of its first steps and Jacobians go to
+    doubling h), recorded; the answer is the one IDAS gives when it picks its own."""
+    from gtmms_casadi import simulation
+
+    x0, p = _loaded(model), model.parameter_values()
+    u = model.inputs(feed_rate=30.0)
+    opts = {"abstol": 1e-7, "reltol": 1e-7}
+    ours = Simulator(model, opts)
+    x_ours, _ = ours.step(x0, u, p, 5.0 / 60.0)
+    h0 = ours.last_integration["first_step_h"]
+    stats_ours = dict(ours.last_stats)
+    monkeypatch.setattr(simulation, "first_step", lambda *a, **k: None)
+    idas = Simulator(model, opts)
+    x_idas, _ = idas.step(x0, u, p, 5.0 / 60.0)
+    assert idas.last_integration["first_step_h"] is None
+    stats_idas = idas.last_stats
+    assert h0 is not None and 0.0 < h0 <= 5.0 / 60.0
+    assert stats_ours["hinused"] == pytest.approx(h0 / (5.0 / 60.0))
+    assert stats_ours["hinused"] > 10.0 * stats_idas["hinused"]
+    assert stats_ours["nlinsetups"] < stats_idas["nlinsetups"]
+    exact, _ = Simulator(model, TOL).step(x0, u, p, 5.0 / 60.0)
+    assert rel(x_ours, exact) < 1e-6 and rel(x_idas, exact) < 1e-6
+
+
+def test_first_step_rounded_to_half_decades_and_within_the_first_output(model):
+    from gtmms_casadi.simulation import first_step
+
+    sim = Simulator(model, {"abstol": 1e-7, "reltol": 1e-7})
+    daef = sim._idas.functions["daeF"]
+    x0, p = _loaded(model), model.parameter_values()
+    u = model.inputs(feed_rate=30.0)
+    z0 = np.asarray(model.aggregates(x0, u, p)).ravel()
+    h = first_step(daef, model, x0, z0, u, p, 0.1, 1.0, sim.options)
+    assert h is not None
+    assert 2.0 * np.log10(h) == pytest.approx(round(2.0 * np.log10(h)))
+    # never beyond the first output time (normalised)
+    assert first_step(daef, model, x0, z0, u, p, 0.1, 0.5 * h, sim.options) <= 0.5 * h
+    bad = x0.copy()
+    bad[0] = np.nan
+    assert first_step(daef, model, bad, z0, u, p, 0.1, 1.0, sim.options) is None
+
+
+def test_user_step0_is_honoured(model):
+    sim = Simulator(model, {"step0": 1e-5})
+    sim.step(_loaded(model), model.inputs(feed_rate=30.0), model.parameter_values(), 0.1)
+    assert sim.last_integration["first_step_h"] is None
+    assert sim.last_stats["hinused"] == pytest.approx(1e-5)
