@@ -42,6 +42,7 @@ import argparse  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from contextlib import contextmanager  # noqa: E402
 
 import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
@@ -49,6 +50,7 @@ from scipy.integrate import solve_ivp  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
+from gtmms_casadi import simulation  # noqa: E402
 from gtmms_casadi.config import load_config  # noqa: E402
 from gtmms_casadi.jit import JIT_CACHE_DIR, JIT_FLAGS, compiled_function  # noqa: E402
 from gtmms_casadi.mill import MillModel  # noqa: E402
@@ -119,6 +121,60 @@ def bench_startup(model, sim, reps: int):
     print(f"  mass balance error {r.mass_balance_error():.1e}, hold-up at {HOURS:g} h "
           f"{float(r.holdup_t()[-1]):.4g} t (mill), fallbacks {len(r.integrator['fallbacks'])}")
     return times
+
+
+# ----------------------------------------------------------------- control-sample restarts
+RESTART_TOL = {"abstol": 1e-7, "reltol": 1e-7}   # the closed loop's plant (ocp/closed_loop.py)
+RESTART_SAMPLE_H, RESTART_SAMPLES = 5.0 / 60.0, 12
+
+
+@contextmanager
+def idas_own_first_step():
+    """The simulator as before issue 24's first step: IDAS picks its own from a loaded mill."""
+    saved = simulation.first_step
+    simulation.first_step = lambda *a, **k: None
+    try:
+        yield
+    finally:
+        simulation.first_step = saved
+
+
+def bench_restart(model, reps: int):
+    """What a closed loop's plant runs: 12 five-minute samples from the steady state, the
+    feed moved +-3 % every sample (an IDAS restart each), at the plant's tolerance; the
+    first step from the second derivative (today) against IDAS's own, timed alternately,
+    both checked against the same samples at 1e-11."""
+    u, p = model.inputs(), model.parameter_values()
+    ss = SteadyStateSolver(model).solve(u, p)
+    feeds = [ss.feed_rate_tph * (1.03 if k % 2 == 0 else 0.97) for k in range(RESTART_SAMPLES)]
+    inputs = [model.inputs(feed_rate=f) for f in feeds]
+
+    def samples(sim):
+        x, n_jac, n_res = ss.x, 0, 0
+        for uk in inputs:
+            x, _ = sim.step(x, uk, p, RESTART_SAMPLE_H)
+            n_jac += sim.last_stats["nlinsetups"]
+            n_res += sim.last_stats["nfevals"]
+        return x, n_jac, n_res
+
+    today, before = Simulator(model, RESTART_TOL), Simulator(model, RESTART_TOL)
+    exact, _, _ = samples(Simulator(model, {"abstol": 1e-11, "reltol": 1e-11}))
+
+    def run_before():
+        with idas_own_first_step():
+            return samples(before)
+
+    (x_t, jac_t, res_t), (x_b, jac_b, res_b) = samples(today), run_before()
+    times = alternate({"today": lambda: samples(today), "before": run_before}, reps)
+    scale = float(np.max(np.abs(exact)))
+    print(f"restarts: {RESTART_SAMPLES} samples of {60 * RESTART_SAMPLE_H:g} min from the steady "
+          f"state, feed +-3 % each, tol {RESTART_TOL['abstol']:g}")
+    print(f"  x{reps} first step from d2x/dt2 (today): {stat(times['today'])}; {jac_t} Jacobians, "
+          f"{res_t} residuals; error {np.max(np.abs(x_t - exact)) / scale:.1e}")
+    print(f"  x{reps} IDAS's own first step:           {stat(times['before'])}; {jac_b} Jacobians, "
+          f"{res_b} residuals; error {np.max(np.abs(x_b - exact)) / scale:.1e}")
+    print(f"RATIO IDAS's own first step / today, restarts: "
+          f"{ratios(times['before'], times['today'])}")
 
 
 # ----------------------------------------------------------------- against scipy
@@ -264,6 +320,7 @@ def bench(path: str, reps: int, jit: bool, scipy: bool):
           f"(model {c_model:.2f} + simulator {c_sim:.2f} + run "
           f"{statistics.median(times['run'][1]):.2f}); run alone median "
           f"{statistics.median(times['run'][0]):.2f} s wall")
+    bench_restart(model, reps)
     if scipy and not model.is_circuit:
         bench_scipy(model, sim, reps, jit)
 
