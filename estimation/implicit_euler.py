@@ -225,8 +225,17 @@ class ImplicitEulerStep:
         """(LU of dG/dw at w, G at w)."""
         self._jg(w, xp, v)
         self.stats["jacobians"] += 1
-        # natural order, threshold pivoting (see the module docstring)
-        return spla.splu(self._A, permc_spec="NATURAL", diag_pivot_thresh=0.1), self._G.copy()
+        try:
+            # natural order, threshold pivoting (see the module docstring)
+            lu = spla.splu(self._A, permc_spec="NATURAL", diag_pivot_thresh=0.1)
+        except RuntimeError as exc:      # SuperLU: "Factor is exactly singular"
+            raise SolverError(
+                f"{self.who}: the Newton matrix of an implicit Euler step of the mill's "
+                f"hold-ups is singular ({exc}): the state or inputs it was given are outside "
+                f"what the mill model can represent (e.g. a hold-up, filling or feed far beyond "
+                f"the mill's, or an estimate driven there by an implausible measurement)",
+                "newton_failed", {}) from None
+        return lu, self._G.copy()
 
     def dG_dv(self, w, xp, v) -> np.ndarray:
         """dG/dv at (w, xp, v): (nw, nv)."""
