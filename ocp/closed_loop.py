@@ -60,7 +60,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 from tqdm import tqdm
 
-from gtmms_casadi.errors import InputError, SolverError
+from gtmms_casadi.errors import ConfigError, InputError, SolverError
 from gtmms_casadi.interrupt import interruptible
 from gtmms_casadi.mill import MillModel
 from gtmms_casadi.simulation import Simulator
@@ -110,9 +110,19 @@ def controller_model_of(plant: MillModel, spec: str) -> MillModel:
         return plant
     try:
         _, ratio, seg = spec.split(":")
-        return MillModel(coarse_config(plant.config, ratio=float(ratio), segments=int(seg)))
+        ratio, seg = float(ratio), int(seg)
     except ValueError as exc:
         raise InputError(f"controller_model {spec!r}: expected coarse:RATIO:SEGMENTS") from exc
+    if seg > plant.layout.K:
+        raise InputError(f"controller_model {spec!r}: {seg} segments is finer than the "
+                         f"plant's {plant.layout.K}; a coarse model has at most as many")
+    model = MillModel(coarse_config(plant.config, ratio=ratio, segments=seg))
+    if model.layout.n > plant.layout.n:
+        raise InputError(f"controller_model {spec!r}: sieve ratio {ratio:g} gives "
+                         f"{model.layout.n} size classes, more than the plant's "
+                         f"{plant.layout.n}; a coarse model has at most as many (a larger "
+                         f"ratio)")
+    return model
 
 
 def _check_estimator_keys(sc: Scenario, estimator: str) -> None:
@@ -165,6 +175,7 @@ class ClosedLoop:
         # replaced by the installed power)
         self.max_power = (cfg.mill.installed_power_kw if sc.max_power_kw is None
                           else sc.max_power_kw)
+        _check_setpoint(sc, cfg, self.max_power)
         #: a circuit with several mills: each mill's limits (its own first)
         self.mill_limits = mill_limits_of(plant, sc, self.max_power,
                                           held=sc.controller != "ipopt")
@@ -855,6 +866,37 @@ def _progress_bar(samples: int, name: str, enabled: bool):
     not ``enabled``), redrawn at most every 0.5 s, closed also on an error or interrupt."""
     return tqdm(total=samples, desc=f"closed loop {name}", unit="sample", file=sys.stderr,
                 disable=not enabled, mininterval=0.5, leave=True, dynamic_ncols=True)
+
+
+def _check_setpoint(sc: Scenario, cfg, max_power_kw: float) -> None:
+    """A tracking objective's set-point within what the mill can show and the scenario
+    allows (a ``ConfigError`` naming ``scenario.setpoint``, exit 2): power in (0, the power
+    limit] (kW; the scenario's max_power_kw, else the installed power), P80 in (0,
+    p80_max_mm] (mm), load in (0, the mill's volume full of its densest ore] (t: no charge
+    weighs more, whatever its filling).  A set-point ~1000x its bound is said to look like
+    W, um or kg given for kW, mm or t."""
+    objective = canonical_objective(sc.objective)
+    if sc.setpoint is None or objective not in ("power", "p80", "load"):
+        return
+    densest = max(c.density_t_m3 for c in cfg.components.values())
+    bound, unit, what = {
+        "power": (max_power_kw, "kW", "the power limit (the scenario's max_power_kw, else "
+                                      "the installed power)"),
+        "p80": (sc.p80_max_mm, "mm", "the P80 limit p80_max_mm"),
+        "load": (cfg.mill.volume_m3 * densest, "t", f"the weight of the mill's "
+                                                    f"{cfg.mill.volume_m3:.4g} m3 full of "
+                                                    f"its densest ore ({densest:g} t/m3)"),
+    }[objective]
+    value = float(sc.setpoint)
+    if 0.0 < value <= bound:
+        return
+    hint = ""
+    if value > 100.0 * bound:
+        hint = {"kW": " (W given for kW?)", "mm": " (um given for mm?)",
+                "t": " (kg given for t?)"}[unit]
+    raise ConfigError("scenario.setpoint",
+                      f"{value:g} {unit} - the {objective} set-point must be > 0 and at most "
+                      f"{what}, {bound:.4g} {unit}{hint}")
 
 
 def mill_limits_of(plant: MillModel, sc: Scenario, own_max_power_kw: float, *,

@@ -12,6 +12,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+#: The MHE window (samples) of ``--estimator mhe`` without ``--mhe-horizon`` (the same as
+#: ``ocp.closed_loop.run_study``'s; not imported from there: the parser is built at start-up).
+MHE_HORIZON_DEFAULT = 6
+
 
 def _table(study: dict) -> str:
     rows = ["| controller | mean throughput (t/h) | specific energy (kWh/t) | meets limits "
@@ -165,13 +169,17 @@ def cmd_mpc(args) -> int:
                          "applies only the solves its acceptance rule accepts")
     if args.estimator not in ("ekf", "mhe"):
         raise InputError(f"--estimator: 'ekf' or 'mhe', got {args.estimator!r}")
-    if args.mhe_horizon < 1:
-        raise InputError(f"--mhe-horizon must be >= 1 sample, got {args.mhe_horizon}")
+    if args.mhe_horizon is not None and args.estimator != "mhe":
+        raise InputError(f"--mhe-horizon {args.mhe_horizon}: the MHE's window; the "
+                         f"estimator is {args.estimator!r} (add --estimator mhe)")
+    mhe_horizon = MHE_HORIZON_DEFAULT if args.mhe_horizon is None else args.mhe_horizon
+    if mhe_horizon < 1:
+        raise InputError(f"--mhe-horizon must be >= 1 sample, got {mhe_horizon}")
     plant = MillModel(config)            # built only once every input has been checked
     quiet = args.json == "-"
     progress = not quiet
     study = run_study(plant, sc, progress=progress, estimator=args.estimator,
-                      mhe_horizon=args.mhe_horizon, mpc_options=options)
+                      mhe_horizon=mhe_horizon, mpc_options=options)
     study.pop("_runs", None)
     study["mpc_options"] = options
     study["max_power_kw"] = (plant.config.mill.installed_power_kw if sc.max_power_kw is None
@@ -218,8 +226,9 @@ def register(subparsers):
                         "(default: the scenario's)")
     m.add_argument("--estimator", default="ekf", choices=("ekf", "mhe"),
                    help="state estimator: extended Kalman filter or moving-horizon estimation")
-    m.add_argument("--mhe-horizon", type=int, default=6, metavar="N",
-                   help="MHE window, samples")
+    m.add_argument("--mhe-horizon", type=int, metavar="N",
+                   help=f"MHE window, samples (with --estimator mhe; default "
+                        f"{MHE_HORIZON_DEFAULT})")
     m.add_argument("--baselines", metavar="LIST",
                    help="baseline controllers run beside the MPC: pi, pi_meeting_limits "
                         "(comma-separated) or none (default: the scenario's)")

@@ -184,6 +184,12 @@ class Scenario:
             raise ConfigError("scenario.setpoint", f"missing value: objective "
                                                    f"{self.objective!r} tracks a set-point "
                                                    f"({unit})")
+        if not unit and self.setpoint is not None:
+            tracking = sorted({k for k, v in OBJECTIVE_ALIASES.items() if v in SETPOINT_UNITS})
+            raise ConfigError("scenario.setpoint", f"{self.setpoint:g} - objective "
+                                                   f"{self.objective!r} tracks no set-point "
+                                                   f"(set objective to one of {tracking}, or "
+                                                   f"remove setpoint)")
         for mv in ("speed", "water"):
             missing = [k for k in (f"{mv}_min", f"{mv}_max") if getattr(self, k) is None]
             if mv in mvs and missing:
