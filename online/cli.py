@@ -43,6 +43,30 @@ def _loop(args):
     return ClosedLoop(MillModel(config), sc)
 
 
+def _check_files(outputs, inputs, exact=()) -> None:
+    """The outputs checked as every command checks them (:func:`gtmms_casadi.outputs.
+    check_outputs`: suffix, folder exists and is writable, not a directory, not one of
+    ``inputs``, no two the same file), before any work; ``exact``: (option, suffix) pairs of
+    outputs that take one format only (``--csv`` a .csv, ``--parquet`` a .parquet)."""
+    import os
+
+    from gtmms_casadi.outputs import check_outputs
+
+    inputs = [str(i) for i in inputs if i is not None]
+    for out in outputs:      # an input named as the output: said so whatever its suffix
+        for item in inputs:
+            if out.path and os.path.exists(out.path) and os.path.exists(item) and \
+                    os.path.samefile(out.path, item):
+                raise InputError(f"{out.option} {out.path}: is one of the command's inputs "
+                                 f"({item}); write the output to another file")
+    check_outputs(outputs, inputs)
+    for out in outputs:
+        for option, suffix in exact:
+            if out.option == option and out.path is not None and \
+                    Path(out.path).suffix.lower() != suffix:
+                raise InputError(f"{option} {out.path}: the file name must end in {suffix}")
+
+
 def _positive(value, option):
     if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
         raise InputError(f"{option} must be a finite number > 0, got {value}")
@@ -93,7 +117,12 @@ def cmd_plant(args) -> int:
     from .plant import parse_fault, serve
     from .security import endpoint_host
 
+    from gtmms_casadi.outputs import Output
+
     _quiet(args.verbose)
+    _check_files([Output("--record", args.record, "table")],
+                 [args.config, args.scenario, args.cert, args.key, args.users_file],
+                 exact=[("--record", ".csv")])
     host, _ = endpoint_host(args.serve, "--serve")
     security = _security(args, server=True)
     _positive(args.speed, "--speed")
@@ -207,8 +236,16 @@ async def _close(session):
 
 # ------------------------------------------------------------------ gtmms history
 def cmd_history(args) -> int:
+    from gtmms_casadi.outputs import Output
+
     from .historian import export, plot_history, read_history
 
+    if Path(args.file).is_dir():
+        raise InputError(f"{args.file}: is a directory, not a historian file (give the "
+                         ".sqlite file gtmms online --historian wrote)")
+    _check_files([Output("--csv", args.csv, "table"), Output("--parquet", args.parquet, "table"),
+                  Output("--plot", args.plot, "figure")], [args.file],
+                 exact=[("--csv", ".csv"), ("--parquet", ".parquet")])
     cols, meta, events = read_history(args.file)
     n = len(cols.get("sample", []))
     print(f"{args.file}: {n} samples, {len(events)} events; mode {meta.get('mode')}, "
@@ -228,16 +265,26 @@ def cmd_history(args) -> int:
 
 # ------------------------------------------------------------------ gtmms replay
 def cmd_replay(args) -> int:
-    from .replay import replay
+    from gtmms_casadi.outputs import Output
+
+    from .replay import GRID_TOLERANCE, replay
     from .tags import load_tags
 
+    _check_files([Output("--out", args.out, "table"), Output("--plot", args.plot, "figure")],
+                 [args.config, args.data, args.tags, args.scenario])
     tags = load_tags(args.tags)
     loop = _loop(args)
     res = replay(loop, tags, args.data, out=args.out, plot=args.plot,
                  estimator=args.estimator)
+    why = ", ".join(f"{n} {k}" for k, n in sorted(res["why"].items()))
     print(f"replay of {args.data}: {res['samples']} samples on the {loop.sc.sample_min:g} min "
-          f"grid, {res['gaps']} without usable data, {res['flagged']} measurements not used; "
-          f"wrote {args.out}" + (f", plot {args.plot}" if args.plot else ""))
+          f"grid, {res['gaps']} without usable data, {res['flagged']} measurements not used"
+          + (f" ({why})" if why else "") + f"; wrote {args.out}"
+          + (f", plot {args.plot}" if args.plot else ""))
+    if res["unused_rows"]:
+        print(f"  {res['unused_rows']} of {res['rows']} rows not used: more than one row "
+              f"between two grid times (each grid time takes the last row at or before it, "
+              f"within {100 * GRID_TOLERANCE:g} % of the sample time)")
     return 0
 
 

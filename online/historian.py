@@ -121,24 +121,29 @@ def read_history(path) -> tuple[dict, dict, list]:
 
 
 def export(cols: dict, path) -> None:
-    """The samples to CSV or Parquet (by the suffix of ``path``)."""
+    """The samples to CSV or Parquet (by the suffix of ``path``), all-or-nothing
+    (:func:`gtmms_casadi.outputs.atomic_path`: a failure leaves no half-written file)."""
+    from gtmms_casadi.outputs import atomic_path
+
     p = Path(path)
-    if p.suffix == ".parquet":
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
-        pq.write_table(pa.table({k: [_sql(v) for v in vals] for k, vals in cols.items()}), p)
-        return
-    if p.suffix != ".csv":
+    if p.suffix.lower() not in (".csv", ".parquet"):
         raise InputError(f"{path}: export to .csv or .parquet")
-    import csv
+    with atomic_path(p) as tmp:
+        if p.suffix.lower() == ".parquet":
+            import pyarrow as pa
+            import pyarrow.parquet as pq
 
-    names = list(cols)
-    with open(p, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(names)
-        for i in range(len(cols[names[0]]) if names else 0):
-            w.writerow(["" if (v := _sql(cols[n][i])) is None else v for n in names])
+            pq.write_table(pa.table({k: [_sql(v) for v in vals] for k, vals in cols.items()}),
+                           tmp)
+            return
+        import csv
+
+        names = list(cols)
+        with open(tmp, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(names)
+            for i in range(len(cols[names[0]]) if names else 0):
+                w.writerow(["" if (v := _sql(cols[n][i])) is None else v for n in names])
 
 
 def _nums(v):
@@ -173,8 +178,10 @@ def plot_history(cols: dict, meta: dict, path, title: str = "") -> None:
               (ax[1, 1], "est_p80_mm", "p80_mm", "p80_max_mm", "P80 (mm)"),
               (ax[2, 0], "est_share", None, None, "hard-ore share (estimated)")]
     for a, est, meas, limit, label in panels:
-        if meas:
-            a.plot(t, _nums(cols[meas]), ".", ms=3, color="0.5", label="measured")
+        if meas:     # the values the screen refused (flagged) are not drawn: a 1e12 kW spike
+            flags = cols.get(f"{meas}_flag") or [""] * len(t)
+            a.plot(t, [v if not f else float("nan") for v, f in zip(_nums(cols[meas]), flags)],
+                   ".", ms=3, color="0.5", label="measured (used)")
         a.plot(t, _nums(cols[est]), label="estimated")
         if limit and lim.get(limit) is not None:
             a.axhline(lim[limit], color="r", ls="--", lw=0.8, label="limit")
@@ -190,5 +197,10 @@ def plot_history(cols: dict, meta: dict, path, title: str = "") -> None:
         a.set_xlabel("plant time (h)")
     fig.suptitle(title or "gtmms online: historian trends")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    from gtmms_casadi.outputs import atomic_path
+
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110)
+    finally:
+        plt.close(fig)

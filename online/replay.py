@@ -4,8 +4,10 @@ DATA: a plant historian's export, CSV or Parquet, with a time column (``time``, 
 ``timestamp`` or the first column: hours as numbers, or ISO 8601 date-times) and one column
 per tag (the tag's ``column``, default its node id; the measured tags and the set-points in
 force).  The rows are put on the scenario's sample grid from the first time on: each grid
-time takes, per tag, the last row at or before it no older than ``max_age_s`` (older: stale,
-not used); empty cells and non-numbers are missing, NaN is NaN - the online screen
+time takes, per tag, the last row at or before it - "at" within :data:`GRID_TOLERANCE` of the
+sample time, so that times rounded in the export (hours to 6 decimals: 0.166667 h is 600.0012
+s) still fall on their grid time - no older than ``max_age_s`` (older: stale, not used); the
+rows no grid time takes (several between two grid times) are counted and said; empty cells and non-numbers are missing, NaN is NaN - the online screen
 (:class:`online.controller.Screen`) decides, so gaps, irregular sampling and bad values are
 handled as online.  The estimator and the MPC (advisory: nothing is applied) run per grid
 sample; the rows (the historian's columns) go to ``--out`` (.csv or .parquet), the trends to
@@ -25,6 +27,10 @@ from gtmms_casadi.errors import InputError
 from .controller import OnlineController, Reading, Sample
 
 TIME_COLUMNS = ("time", "t_h", "timestamp")
+#: a row up to this fraction of the sample time after a grid time is taken as at it (2 %: 6 s
+#: at 5 min, far above the rounding of an export - 1.8 ms for hours to 6 decimals, 0.5 s for
+#: times to the second - and far below a sample)
+GRID_TOLERANCE = 0.02
 
 
 def _read_table(path) -> dict:
@@ -98,14 +104,17 @@ def load_records(path, tags) -> tuple[list, dict]:
 
 
 def grid_samples(times, cols, tags, sample_h: float, max_age_s: float, defaults: dict):
-    """The Samples on the grid (module docstring); wall_ts is the grid time in s so that the
-    screen's age test reads the data's own time."""
-    n = int(math.floor(times[-1] / sample_h + 1e-9)) + 1
+    """(the Samples on the grid, the number of rows no grid time takes) (module docstring);
+    wall_ts is the grid time in s so that the screen's age test reads the data's own time."""
+    tol_h = GRID_TOLERANCE * sample_h
+    n = int(math.floor(times[-1] / sample_h + GRID_TOLERANCE)) + 1
     out = []
+    taken = set()
     last_inputs = dict(defaults)
     for k in range(n):
         t = k * sample_h
-        i = bisect.bisect_right(times, t + 1e-9) - 1
+        i = bisect.bisect_right(times, t + tol_h) - 1
+        taken.add(i)
         measured = {}
         for name, tag in tags.measured.items():
             v = cols[tag.key][i] if i >= 0 else None
@@ -118,12 +127,13 @@ def grid_samples(times, cols, tags, sample_h: float, max_age_s: float, defaults:
                 last_inputs[name] = tag.to_model(vals[i])
         out.append(Sample(k=k, t_h=t, measured=measured, inputs=dict(last_inputs),
                           enabled=False, wall_ts=t * 3600.0))
-    return out
+    return out, len(times) - len(taken - {-1})
 
 
 def replay(loop, tags, data, *, out, plot=None, estimator="ekf") -> dict:
     """Run the soft sensor (and the advisory MPC) over ``data``; write ``out`` (and
-    ``plot``); {"samples", "gaps", "flagged"}."""
+    ``plot``); {"samples", "gaps", "flagged", "why" (flag kind -> count), "rows",
+    "unused_rows" (rows no grid time takes)}."""
     from .client import history_row
     from .historian import COLUMN_NAMES, export, plot_history
 
@@ -135,13 +145,19 @@ def replay(loop, tags, data, *, out, plot=None, estimator="ekf") -> dict:
                             tolerances=tol)
     defaults = {"feed_rate": loop.feed0, "share": loop.sc.share_start, "speed": loop.speed,
                 "water": loop.water_ratio}
-    samples = grid_samples(times, cols, tags, loop.dt_h, tags.quality["max_age_s"], defaults)
+    samples, unused = grid_samples(times, cols, tags, loop.dt_h, tags.quality["max_age_s"],
+                                   defaults)
     rows = {c: [] for c in COLUMN_NAMES}
     gaps = flagged = 0
+    why = {}
     for s in samples:
         d = ctrl.step(s)
         gaps += not any(d.used)
         flagged += sum(1 for u in d.used if not u)
+        for f in d.flags.values():
+            if f:
+                kind = f.split(" (")[0].split(":")[0]
+                why[kind] = why.get(kind, 0) + 1
         row = history_row(d, s, "replay", False)
         for c in COLUMN_NAMES:
             rows[c].append(row.get(c))
@@ -152,4 +168,5 @@ def replay(loop, tags, data, *, out, plot=None, estimator="ekf") -> dict:
                            "max_filling": sc.max_filling, "max_power_kw": loop.max_power,
                            "p80_max_mm": sc.p80_max_mm}}
         plot_history(rows, meta, plot, title=f"replay of {Path(data).name}")
-    return {"samples": len(samples), "gaps": gaps, "flagged": flagged}
+    return {"samples": len(samples), "gaps": gaps, "flagged": flagged, "why": why,
+            "rows": len(times), "unused_rows": unused}
