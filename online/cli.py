@@ -181,7 +181,7 @@ def cmd_online(args) -> int:
         raise InputError(f"--hardness-band: a fraction in (0, 1), got {args.hardness_band}")
     ctrl = OnlineController(loop, mode=args.mode, quality=tags.quality,
                             estimator=args.estimator, tolerances=tol,
-                            hardness_band=args.hardness_band)
+                            hardness_band=args.hardness_band, tags=tags)
     sc = loop.sc
     meta = {"config": str(args.config), "scenario": sc.name, "tags": str(args.tags),
             "mode": args.mode, "endpoint": args.connect,

@@ -10,13 +10,22 @@ starts them; so on clean data at the same samples the online controller's moves 
 
 Screening (item 3): a measurement is not used when its status is not Good, its value is NaN
 or missing, its source timestamp is older than ``max_age_s`` (stale), or it has not changed
-by more than its ``frozen_tolerance`` over ``frozen_samples`` samples (frozen).  The EKF then
+by more than its ``frozen_tolerance`` over ``frozen_samples`` samples (frozen), or its value
+is outside what the mill can physically show (implausible, :func:`physical_bounds`: a wrong
+unit or a spike).  The EKF then
 updates on the measurements left (those not used get an infinite variance: their rows drop
 out of the gain); with none left it only predicts, and the controller holds.  A held step
 (the MPC's step not applied, or no usable data) keeps the set-points in force; after
 ``max_held`` held samples in a row control is handed back (``handback``, with the reason).
 A move outside the scenario's bounds or rate limits is never written (refused and held; it
-is not clamped).
+is not clamped).  A :class:`SolverError` of the MPC's move (its step, or the output bias,
+back-off or scenario tree before it) is a held sample with status ``solver_failed``.
+
+Units (:meth:`OnlineController.check_units`): at the controller's first sample a
+measurement more than :data:`UNIT_RATIO` times off what the model predicts at its starting
+state, which another unit of the tag's dimension would bring within that ratio and within
+the physical bounds, is an :class:`InputError` naming the tag's unit and suggesting the
+other (a power node in W read as kW, a P80 in um read as mm).
 
 Drift (item 4): a two-sided CUSUM of each measurement's innovation in units of its noise
 (:class:`Cusum`, allowance ``k = 0.5``, alarm at ``h = 10``), and, when the EKF carries the
@@ -36,6 +45,47 @@ import numpy as np
 from gtmms_casadi.errors import InputError, SolverError
 
 MEASURED = ("power_kw", "weight_t", "p80_mm")      # the EKF's measurement order
+UNIT_OF = {"power_kw": "kW", "weight_t": "t", "p80_mm": "mm"}
+
+#: the motor's short-term limit over its rating: a mill motor's pull-out (breakdown) torque
+#: is about 1.6-2.5 times its rated torque (IEC 60034-1 asks at least 1.6 of an induction
+#: motor), so a sample's mean power above twice the installed power is no power reading
+MOTOR_OVERLOAD = 2.0
+#: the P80 an analyser can show below the finest sieve: a decade (the model's own P80 lies
+#: on its size grid, a reading a decade under its finest sieve is a unit, not a product)
+P80_BELOW_GRID = 10.0
+#: a first sample this many times off the model's prediction (either way) is a unit
+#: question: sqrt(1000), half-way in decades between two units a factor 1000 apart
+UNIT_RATIO = math.sqrt(1000.0)
+
+
+def physical_bounds(config, max_power_kw: float | None = None) -> dict:
+    """{measurement: (low, high, where from)} of what the mill can physically show, in the
+    model's units, from the config (not tuned numbers):
+
+    * power_kw in [0, :data:`MOTOR_OVERLOAD` x installed power] (``mill.installed_power_kw``,
+      or the scenario's ``max_power_kw`` if larger), kW;
+    * weight_t (the solids hold-up, t) in [0, V (1 - porosity) rho_max]: the mill's volume
+      (``mill.volume_m3`` = pi D^2 L / 4) filled with a packed bed of its densest solid
+      (the components' ``density_t_m3``, or the balls' when ``mill.ball_filling`` > 0) at
+      the bed porosity ``mill.porosity``: more cannot fit in the mill;
+    * p80_mm in [finest sieve / :data:`P80_BELOW_GRID`, top sieve] of ``sizes``: the
+      product cannot be coarser than the grid's top size.
+    """
+    m = config.mill
+    power_hi = MOTOR_OVERLOAD * max(m.installed_power_kw, max_power_kw or 0.0)
+    rho = max(c.density_t_m3 for c in config.components.values())
+    if m.ball_filling > 0:
+        rho = max(rho, m.ball_density_t_m3)
+    weight_hi = m.volume_m3 * (1.0 - m.porosity) * rho
+    sieves = np.asarray(config.sieves_mm, float)
+    return {
+        "power_kw": (0.0, power_hi, f"{MOTOR_OVERLOAD:g} x the installed power"),
+        "weight_t": (0.0, weight_hi, f"the mill volume {m.volume_m3:.4g} m3 packed with "
+                                     f"solids of {rho:g} t/m3 at porosity {m.porosity:g}"),
+        "p80_mm": (float(sieves.min()) / P80_BELOW_GRID, float(sieves.max()),
+                   "the size grid"),
+    }
 
 
 @dataclass
@@ -79,10 +129,23 @@ class Cusum:
         return float(max(self.pos.max(), self.neg.max()))
 
 
+def _unit_message(tag, raw, value, predicted, unit, other) -> str:
+    """The unit check's refusal (:meth:`OnlineController.check_units`)."""
+    r = value / predicted
+    times = f"{r:.3g} times" if r >= 1 else f"1/{1 / r:.3g} of"
+    mu = tag.model_unit
+    seen = f"{raw:.6g} {tag.unit}" + ("" if tag.unit == mu and tag.scale == 1 and
+                                      not tag.offset else f" ({value:.4g} {mu})")
+    return (f"{tag.key}.unit {tag.unit!r}: the first sample {seen} is {times} what the model "
+            f"gives at its start ({predicted:.4g} {mu}); is the node in {unit!r}? "
+            f"({raw:.6g} {unit} is {other:.4g} {mu})")
+
+
 class Screen:
     """The quality screen of the measurements (module docstring)."""
 
-    def __init__(self, quality: dict, tolerances: dict):
+    def __init__(self, quality: dict, tolerances: dict, bounds: dict | None = None):
+        self.bounds = bounds or {}
         self.max_age_s = float(quality["max_age_s"])
         self.frozen_n = int(quality["frozen_samples"])
         self.tol = tolerances
@@ -113,6 +176,12 @@ class Screen:
             return "NaN"
         if r.source_ts is not None and now - r.source_ts > self.max_age_s:
             return f"stale ({now - r.source_ts:.1f} s old)"
+        if m in self.bounds:      # before the frozen test: a spike is not a value held
+            lo, hi, why = self.bounds[m]
+            if not lo <= r.value <= hi:
+                u = UNIT_OF[m]
+                return (f"implausible ({r.value:.4g} {u} outside [{lo:.4g}, {hi:.4g}] {u}, "
+                        f"{why})")
         hist = self.history[m]
         hist.append(r.value)
         del hist[:-self.frozen_n - 1]
@@ -149,16 +218,20 @@ class OnlineController:
     mode: "advisory" (never writes set-points) or "closed-loop" (writes them while the
     plant's enable is set).  quality: :data:`online.tags.QUALITY_DEFAULTS`-shaped.
     hardness_band: the calibrated band of the hardness factor, 1 +- band (default 0.08:
-    on the small test mill the estimate on the calibrated ore wanders within +-0.05)."""
+    on the small test mill the estimate on the calibrated ore wanders within +-0.05).
+    tags: the :class:`online.tags.TagFile` the readings came through (for the unit check at
+    the first sample, :meth:`check_units`; None: not checked)."""
 
     def __init__(self, loop, *, mode: str, quality: dict, estimator: str = "ekf",
                  mhe_horizon: int = 6, tolerances: dict | None = None,
-                 hardness_band: float = 0.08):
+                 hardness_band: float = 0.08, tags=None):
         if mode not in ("advisory", "closed-loop"):
             raise InputError(f"--mode: 'advisory' or 'closed-loop', got {mode!r}")
         self.loop, self.sc, self.mode = loop, loop.sc, mode
         self.max_held = int(quality["max_held"])
-        self.screen = Screen(quality, tolerances or {})
+        self.tags = tags
+        self.bounds = physical_bounds(loop.plant.config, loop.max_power)
+        self.screen = Screen(quality, tolerances or {}, self.bounds)
         self.mpc = loop.build_mpc()
         if estimator == "mhe" and {"speed", "water"} & set(self.mpc.settings.manipulated):
             raise InputError("--estimator mhe assumes the configured speed and water; with "
@@ -340,18 +413,60 @@ class OnlineController:
         inp = s.inputs
         applied = (inp["feed_rate"], inp["share"], inp["speed"], inp["water"])
         lower = self.sc.share_at(s.t_h) if self.sc.mode == "availability" else None
-        (feed, planned, speed, water), soft, note = self.loop.mpc_move(
-            self.mpc, self.est, s.t_h, applied, lower, self.log,
-            y if used.all() else None)
+        try:
+            (feed, planned, speed, water), soft, note = self.loop.mpc_move(
+                self.mpc, self.est, s.t_h, applied, lower, self.log,
+                y if used.all() else None)
+        except SolverError as exc:   # before the step (bias, back-off, tree): held, said
+            from estimation.outcome import StepOutcome
+
+            msg = getattr(exc, "message", None) or str(exc)
+            self.log.record(s.t_h, StepOutcome("solver_failed", 0, 0.0, False, msg))
+            self.log.failures.append({"t_h": s.t_h, "status": "solver_failed",
+                                      "message": f"{msg} (move held)"})
+            return dict(zip(("feed_rate", "share", "speed", "water"), map(float, applied))), \
+                f"MPC solver_failed: {msg}", True
         held = bool(self.log.steps and self.log.steps[-1]["held"])
         return ({"feed_rate": float(feed), "share": float(planned), "speed": float(speed),
                  "water": float(water)}, note, held)
 
+    def check_units(self, s: Sample, y, flags) -> None:
+        """At the first sample: InputError naming ``tags.measured.NAME.unit`` when a
+        measurement is more than :data:`UNIT_RATIO` times off the model's prediction at its
+        starting state and another unit of the tag's dimension brings it within that ratio
+        and the physical bounds (module docstring); the other unit suggested."""
+        if self.tags is None:
+            return
+        from .tags import UNITS
+
+        pred = self._soft_sensor(s)
+        pred = {"power_kw": pred["power_kw"], "weight_t": pred["holdup_t"],
+                "p80_mm": pred["p80_mm"]}
+        for i, m in enumerate(MEASURED):
+            tag = self.tags.measured.get(m)
+            bad = flags[m] and not flags[m].startswith("implausible")
+            if tag is None or bad or not (y[i] > 0 and pred[m] > 0):
+                continue
+            if abs(math.log(y[i] / pred[m])) <= math.log(UNIT_RATIO):
+                continue
+            raw = tag.to_node(y[i])
+            dim, f0 = UNITS[tag.unit]
+            lo, hi, _ = self.bounds[m]
+            for unit, (d2, f1) in UNITS.items():
+                v = tag.offset + tag.scale * tag.factor * raw * f1 / f0
+                if unit == tag.unit or d2 != dim or not (lo <= v <= hi and v > 0):
+                    continue
+                if abs(math.log(v / pred[m])) <= math.log(UNIT_RATIO):
+                    raise InputError(_unit_message(tag, raw, y[i], pred[m], unit, v))
+
     def step(self, s: Sample) -> Decision:
-        """One sample (module docstring).  SolverError of the estimator's prediction is
-        held and said; Ctrl-C is KeyboardInterrupt."""
+        """One sample (module docstring).  SolverError of the estimator's prediction or of
+        the MPC's move is held and said; a tag's unit that the first sample contradicts is
+        an InputError (:meth:`check_units`); Ctrl-C is KeyboardInterrupt."""
         t0 = time.perf_counter()
         y, used, flags = self.screen(s)
+        if self.last_k is None:
+            self.check_units(s, y, flags)
         d = Decision(k=s.k, t_h=s.t_h, move=dict(s.inputs), write=False, status="ok",
                      flags=flags, y=[float(v) for v in y], used=[bool(u) for u in used])
         try:
@@ -369,7 +484,8 @@ class OnlineController:
             step = self.log.steps[-1]
             d.step = {k: step[k] for k in ("status", "iterations", "solve_time_s", "applied")}
             if held:
-                why = f"MPC {step['status']}: set-points held"
+                why = f"MPC {step['status']}: set-points held" + (
+                    f" ({mnote})" if mnote.startswith("MPC solver_failed:") else "")
         else:
             held, why = True, note or "no usable measurement of power or weight"
             d.step = {"status": "not_run", "iterations": 0, "solve_time_s": 0.0,

@@ -142,7 +142,7 @@ def replay(loop, tags, data, *, out, plot=None, estimator="ekf") -> dict:
     times, cols = load_records(data, tags)
     tol = {n: t.frozen_tolerance for n, t in tags.measured.items()}
     ctrl = OnlineController(loop, mode="advisory", quality=tags.quality, estimator=estimator,
-                            tolerances=tol)
+                            tolerances=tol, tags=tags)
     defaults = {"feed_rate": loop.feed0, "share": loop.sc.share_start, "speed": loop.speed,
                 "water": loop.water_ratio}
     samples, unused = grid_samples(times, cols, tags, loop.dt_h, tags.quality["max_age_s"],
