@@ -62,6 +62,7 @@ import numpy as np
 
 from gtmms_casadi.config_reader import read_text_file
 from gtmms_casadi.errors import InputError
+from gtmms_casadi.sizes import looks_like_fractions, looks_like_micrometres
 
 STREAMS = ("feed", "product", "contents")
 #: Scalar quantities a survey may hold that set the steady state's inputs.
@@ -244,10 +245,13 @@ class Survey:
             out = s.sizes_mm[(s.sizes_mm > sieves[0] * (1 + 1e-12))
                              | (s.sizes_mm < sieves[-1] * (1 - 1e-12))]
             if out.size:
+                um = looks_like_micrometres(s.sizes_mm, sieves)
                 raise InputError(
                     f"{self.name}: {s.key.label}: size {out[0]:g} mm outside the model's sieve "
-                    f"range [{sieves[-1]:.4g}, {sieves[0]:.4g}] mm; drop the row or widen "
-                    f"[sizes] in the configuration")
+                    f"range [{sieves[-1]:.4g}, {sieves[0]:.4g}] mm; "
+                    + ("the column's sizes look like um: were um given for mm? size_mm is "
+                       "in mm (divide the sizes by 1000); if they are mm, " if um else "")
+                    + "drop the row or widen [sizes] in the configuration")
 
     def n_points(self) -> int:
         return sum(s.sizes_mm.size for s in self.streams)
@@ -441,6 +445,12 @@ def _read_sizes(sec, name) -> tuple[list[SizeData], np.ndarray]:
         have = ~np.isnan(values[:, j])
         if not np.any(have):
             raise InputError(f"{name}: column {key.label!r} has no values")
+        if looks_like_fractions(values[have, j]):
+            raise InputError(
+                f"{name}: column {key.label!r}: every % passing is <= 1 (at most "
+                f"{np.max(values[have, j]):g} at {int(np.sum(have))} sizes): this looks like "
+                f"fractions (0..1), but the size table takes cumulative % passing (0..100); "
+                f"multiply the column by 100")
         out.append(SizeData(key, sizes[have].copy(), values[have, j].copy()))
     return out, sizes.copy()
 

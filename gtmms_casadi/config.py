@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from .config_reader import MAX_CLASSES, read_text_file  # noqa: F401  (public here too)
+from .config_reader import PLAUSIBILITY_BOUNDS, plausible  # noqa: F401  (documented here)
 from .config_reader import _as_number, _check_decreasing, _sieves, _Table
 from .errors import ConfigError, InputError
 from .sizes import SizeClasses
@@ -236,18 +237,21 @@ def _check_grid_resolves_feed(sieves: np.ndarray, components: dict) -> None:
 
 def _mill(t: _Table) -> MillGeometry:
     g = MillGeometry(
-        diameter_m=t.number("diameter_m", low=0.0, open_low=True, unit="m"),
-        length_m=t.number("length_m", low=0.0, open_low=True, unit="m"),
+        diameter_m=t.number("diameter_m", low=0.0, open_low=True, unit="m",
+                            **plausible("mill.diameter_m")),
+        length_m=t.number("length_m", low=0.0, open_low=True, unit="m",
+                          **plausible("mill.length_m")),
         speed_fraction=t.number("speed_fraction", low=0.0, high=1.0, open_low=True,
                                 open_high=True),
-        installed_power_kw=t.number("installed_power_kw", low=0.0, open_low=True, unit="kW"),
+        installed_power_kw=t.number("installed_power_kw", low=0.0, open_low=True, unit="kW",
+                                    **plausible("mill.installed_power_kw")),
         porosity=t.number("porosity", 0.4, low=0.0, high=1.0, open_low=True, open_high=True),
         ball_filling=t.number("ball_filling", 0.0, low=0.0, high=0.5),
         ball_density_t_m3=t.number("ball_density_t_m3", 7.8, low=0.0, open_low=True,
-                                   unit="t/m3"),
+                                   unit="t/m3", **plausible("mill.ball_density_t_m3")),
         # steel: Y = 200 GPa, mu = 0.3 in eq 37
         ball_stiffness_gpa=t.number("ball_stiffness_gpa", 200.0 / 0.7, low=0.0, open_low=True,
-                                    unit="GPa"),
+                                    unit="GPa", **plausible("mill.ball_stiffness_gpa")),
     )
     t.finish()
     return g
@@ -258,15 +262,17 @@ def _power(t: _Table) -> PowerConfig:
     opts = {}
     for k in ("k", "austin_k", "austin_a"):
         if t.has(k):
-            opts[k] = t.number(k, low=0.0, open_low=True)
+            opts[k] = t.number(k, low=0.0, open_low=True, **plausible(f"power.{k}"))
     # the slurry pool (docs/model.md, "The slurry pool"): Morrell's C model has a term for it
     pool = t.string("slurry_pool", "morrell" if model == "morrell" else "none",
                     choices={"morrell", "none"})
     if pool == "morrell" and model != "morrell":
         raise ConfigError(t.key("slurry_pool"), f"'morrell' needs power.model = 'morrell' "
                                                 f"(the {model} model has no pool term)")
-    cone = t.number("cone_length_m", 0.0, low=0.0, unit="m")
-    trunnion = t.number("trunnion_diameter_m", 0.0, low=0.0, unit="m")
+    cone = t.number("cone_length_m", 0.0, low=0.0, unit="m",
+                    **plausible("power.cone_length_m"))
+    trunnion = t.number("trunnion_diameter_m", 0.0, low=0.0, unit="m",
+                        **plausible("power.trunnion_diameter_m"))
     if model != "morrell" and cone > 0.0:
         raise ConfigError(t.key("cone_length_m"), f"the {model} power model has no cone term")
     t.finish()
@@ -317,14 +323,17 @@ def _breakage(t: _Table, n: int) -> dict:
     rate = t.string("rate", "energy", choices={"energy", "austin", "constant"})
     out: dict[str, Any] = {"rate": rate}
     if rate == "energy":
-        out["efficiency"] = t.number("efficiency", 1.0, low=0.0, open_low=True)
+        out["efficiency"] = t.number("efficiency", 1.0, low=0.0, open_low=True,
+                                     **plausible("breakage.efficiency"))
     elif rate == "austin":
-        out["a_per_h"] = t.number("a_per_h", low=0.0, open_low=True, unit="1/h")
-        out["alpha"] = t.number("alpha")
-        out["mu_mm"] = t.number("mu_mm", low=0.0, open_low=True, unit="mm")
-        out["big_lambda"] = t.number("big_lambda", low=0.0)
+        out["a_per_h"] = t.number("a_per_h", low=0.0, open_low=True, unit="1/h",
+                                  **plausible("breakage.a_per_h"))
+        out["alpha"] = t.number("alpha", low=-10.0, **plausible("breakage.alpha"))
+        out["mu_mm"] = t.number("mu_mm", low=0.0, open_low=True, unit="mm",
+                                **plausible("breakage.mu_mm"))
+        out["big_lambda"] = t.number("big_lambda", low=0.0, **plausible("breakage.big_lambda"))
     else:
-        r = t.numbers("rates_per_h", low=0.0, unit="1/h")
+        r = t.numbers("rates_per_h", low=0.0, unit="1/h", **plausible("breakage.rates_per_h"))
         if r.size == n - 1:
             r = np.append(r, 0.0)
         if r.size != n:
@@ -353,11 +362,13 @@ def _energy(t: _Table, n_components: int, uses_dem: bool) -> dict:
         # not read by a model that uses no DEM energies (constant rates, fixed matrices):
         # the bundled table then only fills the slot
         "dem_table": t.string("dem_table", BUNDLED_DEM_TABLES[0]),
-        "scale": t.number("scale", 1.0, low=0.0, open_low=True),
+        "scale": t.number("scale", 1.0, low=0.0, open_low=True, **plausible("energy.scale")),
         "fine_tail_turning_mm": t.number("fine_tail_turning_mm", 2.0, low=0.0, open_low=True,
-                                         unit="mm"),
-        "fine_tail_exponent": t.number("fine_tail_exponent", 1.0, low=0.0),
-        "fine_tail_width": t.number("fine_tail_width", 0.25, low=0.0, open_low=True),
+                                         unit="mm", **plausible("energy.fine_tail_turning_mm")),
+        "fine_tail_exponent": t.number("fine_tail_exponent", 1.0, low=0.0,
+                                       **plausible("energy.fine_tail_exponent")),
+        "fine_tail_width": t.number("fine_tail_width", 0.25, low=0.0, open_low=True,
+                                    **plausible("energy.fine_tail_width")),
         "absorption": t.string("absorption", "area", choices={"area", "mass"}),
         "fine_capture": t.boolean("fine_capture", True),
     }
@@ -367,11 +378,12 @@ def _energy(t: _Table, n_components: int, uses_dem: bool) -> dict:
 
 def _transport(t: _Table, components: list[str]) -> tuple[dict, dict]:
     out = {
-        "rate_per_h": t.number("rate_per_h", 20.0, low=0.0, open_low=True, unit="1/h"),
+        "rate_per_h": t.number("rate_per_h", 20.0, low=0.0, open_low=True, unit="1/h",
+                               **plausible("transport.rate_per_h")),
         "reference_holdup_t": t.number("reference_holdup_t", 20.0, low=0.0, open_low=True,
-                                       unit="t"),
-        "exponent": t.number("exponent", 1.0, low=0.0),
-        "width_ln": t.number("width_ln", 0.1, low=0.0),
+                                       unit="t", **plausible("transport.reference_holdup_t")),
+        "exponent": t.number("exponent", 1.0, low=0.0, **plausible("transport.exponent")),
+        "width_ln": t.number("width_ln", 0.1, low=0.0, **plausible("transport.width_ln")),
     }
     classes = {}
     for c in components:
@@ -379,8 +391,10 @@ def _transport(t: _Table, components: list[str]) -> tuple[dict, dict]:
         if not ct.data:
             classes[c] = ClassificationConfig(transition_mm=1.0, bypass=1.0)
             continue
-        transition = ct.number("transition_mm", low=0.0, open_low=True, unit="mm")
-        fine = ct.number("fine_mm", None, low=0.0, open_low=True, unit="mm") \
+        transition = ct.number("transition_mm", low=0.0, open_low=True, unit="mm",
+                               **plausible("transport.*.transition_mm"))
+        fine = ct.number("fine_mm", None, low=0.0, open_low=True, unit="mm",
+                         **plausible("transport.*.fine_mm")) \
             if ct.has("fine_mm") else None
         if fine is not None and fine >= transition:
             raise ConfigError(ct.key("fine_mm"), f"must be below {ct.key('transition_mm')} = "
@@ -399,40 +413,47 @@ def _discharge(t: _Table, n: int) -> dict:
     kind = t.string("kind", "grate", choices={"grate", "constant", "none"})
     out: dict[str, Any] = {"kind": kind}
     if kind == "grate":
-        out["xg_mm"] = t.number("xg_mm", low=0.0, open_low=True, unit="mm")
-        out["xm_mm"] = t.number("xm_mm", low=0.0, open_low=True, unit="mm")
+        out["xg_mm"] = t.number("xg_mm", low=0.0, open_low=True, unit="mm",
+                                **plausible("discharge.xg_mm"))
+        out["xm_mm"] = t.number("xm_mm", low=0.0, open_low=True, unit="mm",
+                                **plausible("discharge.xm_mm"))
         if out["xm_mm"] >= out["xg_mm"]:
             raise ConfigError(t.key("xm_mm"), f"must be below xg_mm ({out['xg_mm']} mm), got {out['xm_mm']}")
         out["open_area_fraction"] = t.number("open_area_fraction", low=0.0, high=1.0,
                                              open_low=True)
         out["radial_position"] = t.number("radial_position", low=0.0, high=1.0, open_low=True)
-        out["flow_scale"] = t.number("flow_scale", 1.0, low=0.0, open_low=True)
+        out["flow_scale"] = t.number("flow_scale", 1.0, low=0.0, open_low=True,
+                                     **plausible("discharge.flow_scale"))
         out["pebble_port_fraction"] = t.number("pebble_port_fraction", 0.0, low=0.0, high=1.0)
         if out["pebble_port_fraction"] > 0:
-            out["xp_mm"] = t.number("xp_mm", low=0.0, open_low=True, unit="mm")
+            out["xp_mm"] = t.number("xp_mm", low=0.0, open_low=True, unit="mm",
+                                    **plausible("discharge.xp_mm"))
             if out["xp_mm"] <= out["xg_mm"]:
                 raise ConfigError(t.key("xp_mm"), f"pebble ports must be coarser than the grate: "
                                                   f"must be above xg_mm ({out['xg_mm']} mm), got {out['xp_mm']}")
         else:
-            out["xp_mm"] = t.number("xp_mm", out["xg_mm"], low=0.0, open_low=True, unit="mm")
-        out["width_ln"] = t.number("width_ln", 0.1, low=0.0)
+            out["xp_mm"] = t.number("xp_mm", out["xg_mm"], low=0.0, open_low=True, unit="mm",
+                                    **plausible("discharge.xp_mm"))
+        out["width_ln"] = t.number("width_ln", 0.1, low=0.0, **plausible("discharge.width_ln"))
         # what a slurry pool does to the grate flow (docs/model.md, "The slurry pool")
         out["pool"] = t.string("pool", "jsp", choices={"jsp", "none"})
     elif kind == "constant":
-        r = t.numbers("rates_per_h", low=0.0, unit="1/h")
+        r = t.numbers("rates_per_h", low=0.0, unit="1/h", **plausible("discharge.rates_per_h"))
         if r.size != n:
             raise ConfigError(t.key("rates_per_h"), f"needs {n} values (one per class), got {r.size}")
         out["rates_per_h"] = r
         out["water_rate_per_h"] = t.number("water_rate_per_h", float(r[-1]) if r[-1] > 0 else 1.0,
-                                           low=0.0, open_low=True, unit="1/h")
+                                           low=0.0, open_low=True, unit="1/h",
+                                           **plausible("discharge.water_rate_per_h"))
     t.finish()
     return out
 
 
 def _feed(t: _Table, components: list[str]) -> dict:
     out = {
-        "rate_tph": t.number("rate_tph", low=0.0, unit="t/h"),
-        "water_tph": t.number("water_tph", 0.0, low=0.0, unit="t/h"),
+        "rate_tph": t.number("rate_tph", low=0.0, unit="t/h", **plausible("feed.rate_tph")),
+        "water_tph": t.number("water_tph", 0.0, low=0.0, unit="t/h",
+                               **plausible("feed.water_tph")),
     }
     bt = t.table("blend", required=len(components) > 1)
     blend = {}
@@ -471,7 +492,8 @@ def _components(t: _Table, n_sieves: int) -> dict[str, ComponentConfig]:
         ct = t.table(name, required=True)
         sizes = passing = None
         if ct.has("feed_sizes_mm") or ct.has("feed_passing_percent"):
-            sizes = ct.numbers("feed_sizes_mm", low=0.0, open_low=True, unit="mm")
+            sizes = ct.numbers("feed_sizes_mm", low=0.0, open_low=True, unit="mm",
+                               **plausible("components.*.feed_sizes_mm"))
             passing = ct.numbers("feed_passing_percent", low=0.0, high=100.0)
             if sizes.size != passing.size:
                 raise ConfigError(ct.key("feed_passing_percent"),
@@ -483,8 +505,10 @@ def _components(t: _Table, n_sieves: int) -> dict[str, ComponentConfig]:
                                   f"cumulative passing must not increase towards finer sizes (entry {i})")
         out[name] = ComponentConfig(
             name=name,
-            density_t_m3=ct.number("density_t_m3", low=0.0, open_low=True, unit="t/m3"),
-            stiffness_gpa=ct.number("stiffness_gpa", None, low=0.0, open_low=True, unit="GPa")
+            density_t_m3=ct.number("density_t_m3", low=0.0, open_low=True, unit="t/m3",
+                                   **plausible("components.*.density_t_m3")),
+            stiffness_gpa=ct.number("stiffness_gpa", None, low=0.0, open_low=True, unit="GPa",
+                                    **plausible("components.*.stiffness_gpa"))
             if ct.has("stiffness_gpa") else None,
             feed_sizes_mm=sizes,
             feed_passing_percent=passing,
@@ -564,9 +588,10 @@ def _appearance(t: _Table, components: dict[str, ComponentConfig],
         if kind == "four_d":
             opts["parameters"] = at.string("parameters")
             _check_four_d_parameters(opts["parameters"], at.key("parameters"))
-            opts["x_top_mm"] = at.number("x_top_mm", 63.0, low=0.0, open_low=True, unit="mm")
+            opts["x_top_mm"] = at.number("x_top_mm", 63.0, low=0.0, open_low=True, unit="mm",
+                                         **plausible("appearance.*.x_top_mm"))
             opts["e_top_kwh_t"] = at.number("e_top_kwh_t", 2.5, low=0.0, open_low=True,
-                                            unit="kWh/t")
+                                            unit="kWh/t", **plausible("appearance.*.e_top_kwh_t"))
             opts["above_top"] = at.string("above_top", "self_similar",
                                           choices={"self_similar", "extrapolate"})
             # outside the fitted sizes (docs/model.md, "The 4D function outside its fitted
@@ -574,20 +599,22 @@ def _appearance(t: _Table, components: dict[str, ComponentConfig],
             opts["below_fit"] = at.string("below_fit", "self_similar",
                                           choices={"self_similar", "as_printed"})
             opts["fit_bottom_mm"] = at.number("fit_bottom_mm", 11.0, low=0.0, open_low=True,
-                                              unit="mm")
+                                              unit="mm", **plausible("appearance.*.fit_bottom_mm"))
             opts["above_top_blend_ln"] = at.number("above_top_blend_ln", 0.1, low=0.0, high=2.0)
             opts["below_fit_blend_ln"] = at.number("below_fit_blend_ln", math.log(2.0),
                                                    low=0.0, high=2.0)
             _check_x_top(name, opts, components[name], sieves, at.key("x_top_mm"))
         elif kind == "jk_t10":
             opts["A"] = at.number("A", low=0.0, high=100.0, open_low=True)
-            opts["b"] = at.number("b", low=0.0, open_low=True)
+            opts["b"] = at.number("b", low=0.0, open_low=True, **plausible("appearance.*.b"))
             opts["progeny"] = at.string("progeny", "swebrec", choices={"swebrec", "tn_points"})
             # Shi & Kojovic (2007) size effect and threshold (jk_t10.py): optional
             opts["reference_size_mm"] = at.number("reference_size_mm", None, low=0.0,
-                                                  open_low=True, unit="mm") \
+                                                  open_low=True, unit="mm",
+                                                  **plausible("appearance.*.reference_size_mm")) \
                 if at.has("reference_size_mm") else None
-            opts["threshold_kwh_t"] = at.number("threshold_kwh_t", 0.0, low=0.0, unit="kWh/t")
+            opts["threshold_kwh_t"] = at.number("threshold_kwh_t", 0.0, low=0.0, unit="kWh/t",
+                                                **plausible("appearance.*.threshold_kwh_t"))
         else:
             opts["matrix"] = at.matrix("matrix")
             _check_fixed_matrix(opts["matrix"], sieves, at.key("matrix"))
@@ -612,6 +639,11 @@ def _check_fixed_matrix(matrix, sieves: np.ndarray, key: str) -> None:
         raise ConfigError(key, str(exc)) from None
 
 
+#: the plausibility bound of an initial hold-up value (t) and why
+_HOLDUP = (PLAUSIBILITY_BOUNDS["initial.holdup_t"][0],
+           "plausibility bound: " + PLAUSIBILITY_BOUNDS["initial.holdup_t"][1])
+
+
 def _initial(t: _Table, components: list[str], segments: int, n: int) -> dict:
     out: dict[str, Any] = {"state": t.string("state", "empty", choices={"empty", "holdup"})}
     if out["state"] == "holdup":
@@ -625,12 +657,14 @@ def _initial(t: _Table, components: list[str], segments: int, n: int) -> dict:
                 arr = arr[None, :]
             if arr.shape != (segments, n):
                 raise ConfigError(key, f"needs {segments} segment(s) x {n} classes, got shape {arr.shape}")
-            vals = np.array([[_as_number(x, f"{key}[{k}][{i}]", 0.0, None, False, False, "t")
+            vals = np.array([[_as_number(x, f"{key}[{k}][{i}]", 0.0, _HOLDUP[0], False, False, "t",
+                                          _HOLDUP[1])
                               for i, x in enumerate(row)] for k, row in enumerate(arr)])
             hold[c] = vals
         ht.finish()
         out["holdup_t"] = hold
-        out["water_t"] = t.numbers("water_t", [0.0] * segments, low=0.0, unit="t", length=segments)
+        out["water_t"] = t.numbers("water_t", [0.0] * segments, low=0.0, unit="t", length=segments,
+                                    **plausible("initial.water_t"))
     t.finish()
     return out
 
@@ -713,7 +747,8 @@ def _limits(t: _Table, sieves: np.ndarray, mill: MillGeometry, feed: dict) -> di
                                        open_low=True, unit="kW (mill.installed_power_kw)")
     for k in ("feed_min_tph", "feed_max_tph"):
         if t.has(k):
-            out[k] = t.number(k, low=0.0, open_low=k == "feed_max_tph", unit="t/h")
+            out[k] = t.number(k, low=0.0, open_low=k == "feed_max_tph", unit="t/h",
+                              **plausible(f"limits.{k}"))
     lo, hi = out.get("feed_min_tph"), out.get("feed_max_tph")
     if lo is not None and hi is not None and not lo < hi:
         raise ConfigError(t.key("feed_max_tph"), f"{hi:g} t/h must be above "

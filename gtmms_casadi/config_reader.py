@@ -11,6 +11,7 @@ the mill's configuration with them.
 from __future__ import annotations
 
 import codecs
+import difflib
 import math
 from pathlib import Path
 
@@ -43,18 +44,34 @@ class _Table:
         self.used.add(name)
         if name not in self.data:
             if default is _MISSING:
-                raise ConfigError(self.key(name), "missing value")
+                raise ConfigError(self.key(name), "missing value" + self._misspelt(name))
             return default
         return self.data[name]
+
+    def _misspelt(self, name: str) -> str:
+        """A hint for a missing required key: the table's keys not read yet that are close to
+        it (difflib, as a sweep's unknown key is matched: :data:`NEAR_CUTOFF`), e.g. ``diameter``
+        for ``diameter_m``.  A key one substituted letter away is left out: in this schema
+        that is a sibling key rather than a typo (``xm_mm`` next to a missing ``xg_mm``)."""
+        others = [k for k in self.data if isinstance(k, str)
+                  and k not in self.used | self.asked and not _one_letter_apart(k, name)]
+        near = difflib.get_close_matches(name, others, n=3, cutoff=NEAR_CUTOFF)
+        if not near:
+            return ""
+        given = ", ".join(repr(k) for k in near)
+        where = f"[{self.path}] has" if self.path else "the file has"
+        return f"; {where} {given}: did you mean {name!r} there?"
 
     def table(self, name: str, required: bool = False) -> "_Table":
         value = self.raw(name, _MISSING if required else {})
         return _Table(value, self.key(name))
 
     def number(self, name: str, default=_MISSING, *, low=None, high=None, open_low=False,
-               open_high=False, unit: str = "") -> float:
+               open_high=False, unit: str = "", why: str = "") -> float:
+        """A number in the range; ``why`` says why the upper bound (a plausibility bound:
+        the message then gives the whole range and the reason)."""
         value = self.raw(name, default)
-        return _as_number(value, self.key(name), low, high, open_low, open_high, unit)
+        return _as_number(value, self.key(name), low, high, open_low, open_high, unit, why)
 
     def integer(self, name: str, default=_MISSING, *, low=None) -> int:
         value = self.raw(name, default)
@@ -79,14 +96,14 @@ class _Table:
         return value
 
     def numbers(self, name: str, default=_MISSING, *, low=None, high=None, open_low=False,
-                unit: str = "", length: int | None = None) -> np.ndarray:
+                unit: str = "", length: int | None = None, why: str = "") -> np.ndarray:
         value = self.raw(name, default)
         if value is None:
             return None
         key = self.key(name)
         if not isinstance(value, (list, tuple)):
             raise ConfigError(key, f"must be a list of numbers, got {value!r}")
-        out = np.array([_as_number(v, f"{key}[{i}]", low, high, open_low, False, unit)
+        out = np.array([_as_number(v, f"{key}[{i}]", low, high, open_low, False, unit, why)
                         for i, v in enumerate(value)], dtype=float)
         if length is not None and out.size != length:
             raise ConfigError(key, f"needs {length} values, got {out.size}")
@@ -116,18 +133,111 @@ class _Table:
             raise ConfigError(self.key(name), f"unknown key (allowed here: {allowed})")
 
 
-def _as_number(value, key, low, high, open_low, open_high, unit) -> float:
+#: How close (difflib ratio) a key of the file must be to a missing one to be named as its
+#: likely misspelling; the cutoff of a sweep's unknown-key match (``sweep.keys``).
+NEAR_CUTOFF = 0.6
+
+
+def _one_letter_apart(a: str, b: str) -> bool:
+    """Same length, one character different (a substitution)."""
+    return len(a) == len(b) and sum(x != y for x, y in zip(a, b)) == 1
+
+
+def _as_number(value, key, low, high, open_low, open_high, unit, why="") -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(key, f"must be a number, got {value!r}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:   # an integer beyond the float range (10**400)
+        raise ConfigError(key, f"must be finite, got an integer of {len(str(abs(value)))} "
+                               f"digits") from None
     if not math.isfinite(v):
         raise ConfigError(key, f"must be finite, got {v}")
     u = f" {unit}" if unit else ""
     if low is not None and (v <= low if open_low else v < low):
         raise ConfigError(key, f"must be {'>' if open_low else '>='} {low}{u}, got {v}")
     if high is not None and (v >= high if open_high else v > high):
+        if why:
+            lo = "(-inf" if low is None else f"{'(' if open_low else '['}{low:g}"
+            raise ConfigError(key, f"must lie in {lo}, {high:g}{')' if open_high else ']'}{u} "
+                                   f"({why}), got {v:g}")
         raise ConfigError(key, f"must be {'<' if open_high else '<='} {high}{u}, got {v}")
     return v
+
+
+#: Plausibility bounds (upper limits) of the configuration's unbounded numbers, by key path
+#: (``*`` a component's name): (highest value, why).  Not physical laws: generous limits
+#: beyond any real tumbling mill, which catch a unit slip or a runaway number before it
+#: overflows in the model (1e300 m gave an OverflowError in the volume pi D^2 L / 4, and
+#: numpy overflow warnings further on).  docs/config.md lists them.
+_WIDEST_MILL = "the largest tumbling mills are about 13 m across"
+_LONGEST_MILL = "mill bodies are at most a few diameters long"
+PLAUSIBILITY_BOUNDS = {
+    "mill.diameter_m": (20.0, _WIDEST_MILL),
+    "mill.length_m": (30.0, _LONGEST_MILL),
+    "mill.installed_power_kw": (1e5, "beyond any mill motor (a few tens of MW at most)"),
+    "mill.ball_density_t_m3": (25.0, "denser than any metal used for media (steel 7.8 t/m3)"),
+    "mill.ball_stiffness_gpa": (2000.0, "stiffer than diamond (about 1000 GPa)"),
+    "power.cone_length_m": (20.0, _LONGEST_MILL),
+    "power.trunnion_diameter_m": (20.0, _WIDEST_MILL),
+    "power.k": (10.0, "Morrell's k (heat losses and the like) is 1.26"),
+    "power.austin_k": (100.0, "Austin's fitted K is 10.6"),
+    "power.austin_a": (100.0, "Austin's fitted A is 1.03"),
+    "breakage.efficiency": (100.0, "a calibration factor of order 1 (the examples fit 0.3-1.5)"),
+    "breakage.a_per_h": (1e5, ("a breakage rate above 1e5 1/h breaks a class in a "
+                                  "fraction of a second")),
+    "breakage.alpha": (10.0, "Austin's exponent is of order 1"),
+    "breakage.mu_mm": (1000.0, "1 m, coarser than any mill feed"),
+    "breakage.big_lambda": (100.0, "Austin's Lambda is of order 1-10"),
+    "breakage.rates_per_h": (1e5, ("a breakage rate above 1e5 1/h breaks a class in a "
+                                  "fraction of a second")),
+    "energy.scale": (100.0, "a calibration multiplier of order 1 of the DEM energies"),
+    "energy.fine_tail_turning_mm": (1000.0, "1 m, coarser than any mill feed"),
+    "energy.fine_tail_exponent": (10.0, "a shape exponent of order 1"),
+    "energy.fine_tail_width": (10.0, "a width in ln size of order 1"),
+    "transport.rate_per_h": (1e4, "above 1e4 1/h the mill body empties in under a second"),
+    "transport.reference_holdup_t": (1e5, "1e5 t, beyond the charge of any mill"),
+    "transport.exponent": (10.0, "a hold-up exponent of order 1"),
+    "transport.width_ln": (10.0, "a width in ln size of order 1"),
+    "transport.*.transition_mm": (1000.0, "1 m, coarser than any mill feed"),
+    "transport.*.fine_mm": (1000.0, "1 m, coarser than any mill feed"),
+    "discharge.xg_mm": (1000.0, "1 m, wider than any grate or pebble port"),
+    "discharge.xm_mm": (1000.0, "1 m, wider than any grate or pebble port"),
+    "discharge.xp_mm": (1000.0, "1 m, wider than any grate or pebble port"),
+    "discharge.flow_scale": (100.0, "a calibration multiplier of order 1"),
+    "discharge.width_ln": (10.0, "a width in ln size of order 1"),
+    "discharge.rates_per_h": (1e5, ("a discharge rate above 1e5 1/h empties a class in a "
+                                   "fraction of a second")),
+    "discharge.water_rate_per_h": (1e5, ("a discharge rate above 1e5 1/h empties the water in "
+                                        "a fraction of a second")),
+    "feed.rate_tph": (1e5, "beyond any grinding line (thousands of t/h)"),
+    "feed.water_tph": (1e5, "beyond any grinding line (thousands of t/h)"),
+    "components.*.density_t_m3": (25.0, "denser than any mineral (gold 19.3 t/m3)"),
+    "components.*.stiffness_gpa": (2000.0, "stiffer than diamond (about 1000 GPa)"),
+    "components.*.feed_sizes_mm": (5000.0, "5 m, coarser than any mill feed"),
+    "appearance.*.x_top_mm": (5000.0, "5 m, coarser than any mill feed"),
+    "appearance.*.e_top_kwh_t": (1e4, "far above any specific breakage energy"),
+    "appearance.*.fit_bottom_mm": (5000.0, "5 m, coarser than any mill feed"),
+    "appearance.*.b": (100.0, "the JK parameter b is of order 0.1-10 t/kWh"),
+    "appearance.*.reference_size_mm": (5000.0, "5 m, coarser than any mill feed"),
+    "appearance.*.threshold_kwh_t": (1e4, "far above any specific breakage energy"),
+    "sizes.top_mm": (5000.0, "5 m, coarser than any mill feed"),
+    "sizes.bottom_mm": (5000.0, "5 m, coarser than any mill feed"),
+    "sizes.sieves_mm": (5000.0, "5 m, coarser than any mill feed"),
+    "sizes.ratio": (10.0, "a sieve ratio of order sqrt(2)"),
+    "initial.holdup_t": (1e5, "1e5 t, beyond the charge of any mill"),
+    "initial.water_t": (1e5, "1e5 t, beyond the charge of any mill"),
+    "limits.feed_min_tph": (1e5, "beyond any grinding line (thousands of t/h)"),
+    "limits.feed_max_tph": (1e5, "beyond any grinding line (thousands of t/h)"),
+}
+
+
+def plausible(key: str) -> dict:
+    """``high`` and ``why`` of a key's plausibility bound (:data:`PLAUSIBILITY_BOUNDS`), as
+    keyword arguments of :meth:`_Table.number`; ``key`` the generic path (``*`` for a
+    component)."""
+    high, why = PLAUSIBILITY_BOUNDS[key]
+    return {"high": high, "why": f"plausibility bound: {why}"}
 
 
 #: Most size classes a configuration may have: the breakage matrices grow as n^2 per
@@ -141,12 +251,14 @@ def _sieves(t: _Table) -> tuple[np.ndarray, str]:
     if t.has("sieves_mm"):
         if t.has("top_mm") or t.has("bottom_mm"):
             raise ConfigError(t.path, "give either sieves_mm or top_mm/bottom_mm, not both")
-        s = t.numbers("sieves_mm", low=0.0, open_low=True, unit="mm")
+        s = t.numbers("sieves_mm", low=0.0, open_low=True, unit="mm",
+                      **plausible("sizes.sieves_mm"))
         _check_decreasing(s, t.key("sieves_mm"))
     else:
-        top = t.number("top_mm", low=0.0, open_low=True, unit="mm")
-        bottom = t.number("bottom_mm", 0.038, low=0.0, open_low=True, unit="mm")
-        ratio = t.number("ratio", 2**0.5, low=1.0, open_low=True)
+        top = t.number("top_mm", low=0.0, open_low=True, unit="mm", **plausible("sizes.top_mm"))
+        bottom = t.number("bottom_mm", 0.038, low=0.0, open_low=True, unit="mm",
+                          **plausible("sizes.bottom_mm"))
+        ratio = t.number("ratio", 2**0.5, low=1.0, open_low=True, **plausible("sizes.ratio"))
         if bottom >= top:
             raise ConfigError(t.key("bottom_mm"), f"must be below top_mm ({top}), got {bottom}")
         s = sqrt2_series(top, bottom, ratio)
@@ -205,7 +317,8 @@ def read_text_file(path, what: str = "configuration file", error=None) -> str:
         return data[bom:].decode("utf-8")
     except UnicodeDecodeError as exc:
         at = bom + exc.start   # offset in the file, byte-order mark included
-        raise error(f"not UTF-8 text (byte 0x{data[at]:02x} at byte offset {at} "
+        line = data[:at].count(b"\n") + 1
+        raise error(f"not UTF-8 text (byte 0x{data[at]:02x} at byte offset {at} on line {line} "
                     f"is not valid UTF-8); the {what} must be UTF-8 text: re-save it as "
                     f"UTF-8") from None
 

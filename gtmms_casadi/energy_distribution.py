@@ -34,6 +34,7 @@ described shape, with magnitudes to be calibrated (see its header).
 from __future__ import annotations
 
 import csv
+import io
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,6 +42,7 @@ import numpy as np
 
 from . import validation as check
 from .backend import exp, fabs, fmax, is_casadi, log, total
+from .config_reader import read_text_file
 from .errors import InputError
 
 DATA_DIR = Path(__file__).parent / "data"
@@ -83,28 +85,35 @@ class DEMEnergyTable:
 
     @classmethod
     def from_csv(cls, path) -> "DEMEnergyTable":
-        """Read a CSV with columns ``size_mm, specific_energy_kwh_t``; '#' starts a comment."""
+        """Read a CSV with columns ``size_mm, specific_energy_kwh_t`` (mm, kWh/t); '#' starts
+        a comment.  UTF-8 (a byte-order mark is dropped); every mistake, the file's (not
+        found, not UTF-8, ...) or a row's (wrong number of cells, not a number), raises an
+        :class:`InputError` naming the file and, for a row, its line."""
         path = Path(path)
-        if not path.is_file():
-            raise InputError(f"DEM energy table not found: {path}")
-        sizes, energies = [], []
-        with path.open(newline="") as fh:
-            rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
+        text = read_text_file(path, "DEM energy table",
+                              error=lambda message: InputError(f"{path}: {message}"))
+        rows = [(lineno, [c.strip() for c in row]) for lineno, row in
+                enumerate(csv.reader(io.StringIO(text, newline="")), start=1)
+                if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#")]
         if not rows:
             raise InputError(f"{path}: no rows")
-        header = [h.strip().lower() for h in rows[0]]
-        if header[:2] != ["size_mm", "specific_energy_kwh_t"]:
-            raise InputError(
-                f"{path}: header must be 'size_mm,specific_energy_kwh_t', got {','.join(rows[0])}"
-            )
-        for lineno, row in enumerate(rows[1:], start=2):
-            if len(row) < 2:
-                raise InputError(f"{path}: data row {lineno} has {len(row)} columns, need 2")
+        hline, header = rows[0]
+        if [h.lower() for h in _without_trailing_blanks(header)] != \
+                ["size_mm", "specific_energy_kwh_t"]:
+            raise InputError(f"{path}: line {hline}: header must be "
+                             f"'size_mm,specific_energy_kwh_t', got {','.join(header)!r}")
+        sizes, energies = [], []
+        for lineno, row in rows[1:]:
+            cells = _without_trailing_blanks(row)
+            if len(cells) != 2:
+                raise InputError(f"{path}: line {lineno}: {len(cells)} cell(s) "
+                                 f"({','.join(row)!r}); a row is size_mm,specific_energy_kwh_t")
             try:
-                sizes.append(float(row[0]))
-                energies.append(float(row[1]))
-            except ValueError as exc:
-                raise InputError(f"{path}: data row {lineno} is not numeric: {row}") from exc
+                sizes.append(float(cells[0]))
+                energies.append(float(cells[1]))
+            except ValueError:
+                raise InputError(f"{path}: line {lineno}: not numeric: {','.join(row)!r}") \
+                    from None
         return cls(np.array(sizes), np.array(energies), source=str(path))
 
     @classmethod
@@ -120,6 +129,14 @@ class DEMEnergyTable:
         lx = np.log(self.sizes_mm[::-1])
         le = np.log(self.energy_kwh_t[::-1])
         return np.exp(np.interp(np.log(x), lx, le))
+
+
+def _without_trailing_blanks(cells: list[str]) -> list[str]:
+    """A CSV row without the empty cells a spreadsheet leaves at its end."""
+    out = list(cells)
+    while out and not out[-1]:
+        out.pop()
+    return out
 
 
 def fine_tail_factor(x_mm, turning_mm=DEFAULT_TURNING_MM, exponent=DEFAULT_TAIL_EXPONENT,

@@ -163,12 +163,49 @@ def retained_from_table(sieves_mm, table_sizes_mm, table_passing_percent, where:
             slope = np.log(ps[-2] / ps[-1]) / np.log(xs[-2] / xs[-1])
             p_at[below] = ps[-1] * (sieves[below] / xs[-1]) ** slope
     if p_at[0] < 1.0 - 1e-9:
+        hint = _unit_slip_hint(xs, ps * 100.0, sieves)
         raise InputError(
             f"{where}: only {100 * p_at[0]:.3g} % passes the top sieve ({sieves[0]} mm); "
-            f"raise sizes.top_mm to the feed top size")
+            + (f"{hint}; if the table is right, raise sizes.top_mm to the feed top size"
+               if hint else "raise sizes.top_mm to the feed top size"))
     p_at[0] = 1.0
     retained = np.append(p_at[:-1] - p_at[1:], p_at[-1])
     return retained
+
+
+def looks_like_fractions(passing_percent) -> bool:
+    """True if a cumulative % passing curve of more than one sieve has every value <= 1:
+    almost surely fractions (0..1) written where percent (0..100) belongs, since a real
+    distribution that fine passes its coarsest sieve almost entirely."""
+    p = np.asarray(passing_percent, dtype=float)
+    return p.size > 1 and bool(np.all(p <= 1.0))
+
+
+#: How many times the grid's top size the coarsest size of a table must be for the table to
+#: look like um read as mm (a coarsest size a few times the top is a grid too small).
+UM_SLIP_RATIO = 10.0
+
+
+def looks_like_micrometres(sizes_mm, sieves_mm) -> bool:
+    """True if sizes meant in mm look like um: the coarsest lies more than
+    :data:`UM_SLIP_RATIO` times above the grid's top size, but divided by 1000 inside the
+    grid (a product's 2800 um read as mm on a 130 mm grid)."""
+    top = float(np.max(sizes_mm))
+    hi, lo = float(np.max(sieves_mm)), float(np.min(sieves_mm))
+    return top > UM_SLIP_RATIO * hi and lo * (1 - 1e-9) <= top / 1000.0 <= hi * (1 + 1e-9)
+
+
+def _unit_slip_hint(sizes_mm, passing_percent, sieves_mm) -> str:
+    """The likely unit mistake behind a feed table that does not pass the top sieve."""
+    hints = []
+    if looks_like_fractions(passing_percent):
+        hints.append("every % passing value is <= 1: were fractions (0..1) given for percent "
+                     "(0..100)? multiply them by 100")
+    if looks_like_micrometres(sizes_mm, sieves_mm):
+        hints.append(f"the feed sizes look like um (top {float(np.max(sizes_mm)):g} vs the "
+                     f"grid's {float(np.max(sieves_mm)):g} mm): were um given for mm? divide "
+                     f"them by 1000")
+    return "; ".join(hints)
 
 
 def size_at_passing(sizes: "SizeClasses", passing, fraction: float):

@@ -92,6 +92,32 @@ def _grid_arg(text: str, what: str) -> list[float]:
     return [_number(v, what) for v in text.split(",") if v.strip()]
 
 
+def _option_value(option: str, make, *values):
+    """``make(*values)``, an InputError of it naming the command-line option it came from."""
+    try:
+        return make(*values)
+    except InputError as exc:
+        raise InputError(f"{option}: {exc}") from None
+
+
+#: The circuit-unit options of ``gtmms optimise`` -> (args attribute, the unit they need).
+CIRCUIT_UNIT_OPTIONS = {"--crusher-setting": ("crusher_setting", "crusher"),
+                        "--screen-cut": ("screen_cut", "screen"),
+                        "--water-bounds": ("water_bounds", "sump or mixer")}
+
+
+def _check_single_mill_options(args, model) -> None:
+    """A single mill (no [flowsheet]) has no crusher, screen or sump: an option that sets one
+    is refused saying so (not as a circuit with 0 crushers)."""
+    if model.is_circuit:
+        return
+    for option, (attr, unit) in CIRCUIT_UNIT_OPTIONS.items():
+        if getattr(args, attr, None):
+            raise InputError(f"{option}: {args.config} has no {unit}: it is a single mill "
+                             f"(no [flowsheet]); {option} sets a unit of a circuit "
+                             f"(docs/circuits.md)")
+
+
 def spec_from_args(args):
     from .optimise import OptimisationSpec, ProductTarget
 
@@ -108,10 +134,11 @@ def spec_from_args(args):
                              f"{objective!r} (use --minimise specific_energy)")
     product = []
     if args.p80_max is not None:
-        product.append(ProductTarget.p80(args.p80_max, args.product_of))
+        product.append(_option_value("--p80-max", ProductTarget.p80, args.p80_max,
+                                     args.product_of))
     if args.passing is not None:
         size, pct = _passing_arg(args.passing)
-        product.append(ProductTarget(size, pct, args.product_of))
+        product.append(_option_value("--passing", ProductTarget, size, pct, args.product_of))
     if args.product_of and not product:
         raise InputError("--product-of needs --p80-max or --passing")
     power_max, mill_power = _mill_values(args.power_max, "--power-max", _number)
@@ -159,6 +186,7 @@ def cmd_optimise(args) -> int:
 
     check_command_outputs(args, inputs=[args.config])
     model = _cli._build_model(args.config)
+    _check_single_mill_options(args, model)
     spec = spec_from_args(args)
     p80_grid, share = _default_sweeps(args, spec, model)
     if args.plot and not (p80_grid or share):

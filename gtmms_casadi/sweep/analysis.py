@@ -18,7 +18,11 @@ Sensitivities of each output to each varied key:
   particular design; Latin hypercube samples suit it), ST not estimated;
 * a tornado swing: the mean output over the scenarios in the key's lowest fifth and in its
   highest fifth (by design coordinate), minus the overall mean; signed, in the output's
-  unit, for every sampling (a grid's lowest and highest levels).
+  unit, for every sampling (a grid's lowest and highest levels).  It is a mean over the
+  ends: with fewer than :data:`MIN_END_SCENARIOS` solved scenarios at an end (a sweep of a
+  few scenarios, ``--limit 2``) or with the same scenarios at a key's ends as at another's,
+  it would be one scenario's output, the same for every key, and is not given (the note
+  says why).
 """
 
 from __future__ import annotations
@@ -30,6 +34,10 @@ import numpy as np
 
 #: Fraction of the scenarios at each end of a key's range for the tornado swing.
 TORNADO_FRACTION = 0.2
+#: Fewest solved scenarios at each end of a key's range for its tornado swing: from a single
+#: scenario at each end (2 to 9 solved scenarios) every key's swing is that scenario's output
+#: minus the mean, the same for all keys (2 scenarios: +-half their difference for each).
+MIN_END_SCENARIOS = 2
 #: Fewest solved scenarios for RBD-FAST indices (fewer: the tornado swing only).
 RBD_MIN_ROWS = 60
 #: Percentiles reported for each output.
@@ -58,6 +66,8 @@ class Sensitivity:
     st: float
     swing_low: float
     swing_high: float
+    #: why the swing is not given (nan), "" when it is
+    swing_note: str = ""
 
 
 def headline_outputs(job_kind: str, cols=()) -> list[str]:
@@ -129,10 +139,36 @@ def sensitivities(cols: dict, spec, unit: np.ndarray, output: str) -> tuple[list
         elif spec.sampling != "grid" and yo.size >= RBD_MIN_ROWS:
             s1, conf = _rbd_fast(spec, x, yo)
             method = "first-order indices (SALib RBD-FAST)"
-    swings = [_swing(x[:, j], yo) for j in range(len(spec.varied))]
+    names = [v.name for v in spec.varied]
+    swings = _swings(x, yo, names)
     out = [Sensitivity(v.name, float(s1[j]), float(conf[j]), float(st[j]), *swings[j])
            for j, v in enumerate(spec.varied)]
     return out, method
+
+
+def _swings(x: np.ndarray, y: np.ndarray, names: list[str]) -> list[tuple]:
+    """(low, high, note) of each key's tornado swing (:func:`_swing`); a key whose ends hold
+    the same scenarios as another key's (either way round) gets nan and a note: the swing
+    cannot tell the two apart."""
+    ends = [_ends(x[:, j]) for j in range(x.shape[1])] if y.size >= 2 else [None] * len(names)
+    out = []
+    for j, name in enumerate(names):
+        low, high, note = _swing(x[:, j], y)
+        if not note and ends[j] is not None:
+            same = [names[k] for k in range(len(names)) if k != j and ends[k] is not None
+                    and {ends[k][0], ends[k][1]} == {ends[j][0], ends[j][1]}]
+            if same:
+                low = high = float("nan")
+                note = (f"not separable: the same scenarios at its ends as "
+                        f"{', '.join(same)}")
+        out.append((low, high, note))
+    return out
+
+
+def _ends(xj: np.ndarray) -> tuple[frozenset, frozenset]:
+    """The rows in the key's lowest and highest fifth (by design coordinate)."""
+    lo, hi = np.quantile(xj, [TORNADO_FRACTION, 1.0 - TORNADO_FRACTION])
+    return frozenset(np.flatnonzero(xj <= lo)), frozenset(np.flatnonzero(xj >= hi))
 
 
 def _sobol(spec, y):
@@ -157,16 +193,25 @@ def _rbd_fast(spec, x, y):
     return np.asarray(si["S1"]), np.asarray(si["S1_conf"])
 
 
-def _swing(xj: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    """Mean of y at the key's low and high ends, minus the overall mean."""
+def _swing(xj: np.ndarray, y: np.ndarray) -> tuple[float, float, str]:
+    """Mean of y at the key's low and high ends, minus the overall mean, and "" - or nan,
+    nan and why not (fewer than 2 solved scenarios, no spread of the key, fewer than
+    :data:`MIN_END_SCENARIOS` scenarios at an end)."""
+    nan = float("nan")
     if y.size < 2:
-        return float("nan"), float("nan")
+        return nan, nan, f"not defined ({y.size} solved scenario(s))"
     lo, hi = np.quantile(xj, [TORNADO_FRACTION, 1.0 - TORNADO_FRACTION])
     mean = float(np.mean(y))
     low, high = y[xj <= lo], y[xj >= hi]
     if low.size == 0 or high.size == 0 or lo == hi:
-        return float("nan"), float("nan")
-    return float(np.mean(low)) - mean, float(np.mean(high)) - mean
+        return nan, nan, "not defined (the key has no spread among the solved scenarios)"
+    fewest = min(low.size, high.size)
+    if fewest < MIN_END_SCENARIOS:
+        need = int(np.ceil(MIN_END_SCENARIOS / TORNADO_FRACTION))
+        return nan, nan, (f"not separable from the other keys' ({fewest} solved scenario "
+                          f"at an end of its range, {y.size} in all; >= {MIN_END_SCENARIOS} "
+                          f"needed: about {need} scenarios)")
+    return float(np.mean(low)) - mean, float(np.mean(high)) - mean, ""
 
 
 def summary_lines(cols: dict, spec, unit: np.ndarray) -> list[str]:
@@ -196,10 +241,10 @@ def summary_lines(cols: dict, spec, unit: np.ndarray) -> list[str]:
 
 
 def _swing_words(s: "Sensitivity") -> str:
-    """The tornado swing as printed; where it is undefined (fewer than 2 solved scenarios,
-    or a key without spread among them) says so instead of printing nan."""
+    """The tornado swing as printed; where it is not given (:func:`_swing`) says why
+    instead of printing nan."""
     if np.isnan(s.swing_low) or np.isnan(s.swing_high):
-        return "swing not defined (fewer than 2 solved scenarios at the key's two ends)"
+        return f"swing {s.swing_note or 'not defined'}"
     return f"swing {s.swing_low:+.4g} / {s.swing_high:+.4g}"
 
 

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..config_reader import NEAR_CUTOFF
 from ..errors import ConfigError, InputError
 from ..sizes import retained_from_table
 from .spec import SweepSpec, Varied
@@ -218,7 +219,7 @@ def _unknown_key_message(key, raw, leaves, params, inputs) -> str:
         kind = "a table" if isinstance(node, dict) else f"{node!r}, not a number"
         return f"{key} is {kind} in the config; a sweep varies numbers"
     candidates = sorted(set(leaves) | set(params.names) | set(inputs))
-    near = difflib.get_close_matches(key, candidates, n=NEAR_MATCHES, cutoff=0.6)
+    near = difflib.get_close_matches(key, candidates, n=NEAR_MATCHES, cutoff=NEAR_CUTOFF)
     hint = (f"; did you mean {', '.join(near)}?" if near else
             f"; the config's numeric keys include {', '.join(candidates[:8])}, ...")
     return f"no such key in the config: {key}{hint}{_unit_keys(key, raw, leaves, params)}"
