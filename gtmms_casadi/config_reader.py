@@ -130,7 +130,10 @@ class _Table:
         if unknown:
             name = sorted(unknown)[0]
             allowed = sorted(self.used | self.asked | set(known))
-            raise ConfigError(self.key(name), f"unknown key (allowed here: {allowed})")
+            near = difflib.get_close_matches(name, allowed, n=3, cutoff=NEAR_CUTOFF) \
+                if isinstance(name, str) else []
+            hint = f"; did you mean {' or '.join(repr(k) for k in near)}?" if near else ""
+            raise ConfigError(self.key(name), f"unknown key (allowed here: {allowed}){hint}")
 
 
 #: How close (difflib ratio) a key of the file must be to a missing one to be named as its

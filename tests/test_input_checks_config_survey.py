@@ -210,6 +210,14 @@ def test_misspelt_required_key_says_did_you_mean():
         parse_config(raw, str(LKAB))
 
 
+def test_misspelt_optional_key_also_says_did_you_mean():
+    raw = _raw()
+    raw["mill"]["porosty"] = raw["mill"].pop("porosity")
+    with pytest.raises(ConfigError, match=r"^mill\.porosty: unknown key \(allowed here: .*\); "
+                                          r"did you mean 'porosity'\?$"):
+        parse_config(raw, str(LKAB))
+
+
 def test_missing_key_beside_a_sibling_key_gets_no_false_hint():
     raw = _raw()
     del raw["discharge"]["xg_mm"]          # xm_mm, one letter away, is a key of its own
