@@ -428,6 +428,9 @@ class OnlineSession:
         except asyncio.CancelledError:
             await self.stop("stopped (Ctrl-C or SIGTERM)")
             raise
+        except InputError as exc:     # a tag's unit the first sample contradicts: exit 2
+            await self.stop(f"refused: {exc}")
+            raise
         await self.stop("finished")
 
     async def _lost(self, exc) -> None:

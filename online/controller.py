@@ -230,6 +230,7 @@ class OnlineController:
         self.loop, self.sc, self.mode = loop, loop.sc, mode
         self.max_held = int(quality["max_held"])
         self.tags = tags
+        self._units_checked = False
         self.bounds = physical_bounds(loop.plant.config, loop.max_power)
         self.screen = Screen(quality, tolerances or {}, self.bounds)
         self.mpc = loop.build_mpc()
@@ -465,7 +466,8 @@ class OnlineController:
         an InputError (:meth:`check_units`); Ctrl-C is KeyboardInterrupt."""
         t0 = time.perf_counter()
         y, used, flags = self.screen(s)
-        if self.last_k is None:
+        if not self._units_checked:      # once: a plant restarted later is no unit question
+            self._units_checked = True
             self.check_units(s, y, flags)
         d = Decision(k=s.k, t_h=s.t_h, move=dict(s.inputs), write=False, status="ok",
                      flags=flags, y=[float(v) for v in y], used=[bool(u) for u in used])
