@@ -60,6 +60,15 @@ def test_survey_file_of_fractions_names_the_file(tmp_path):
         read_survey(p)
 
 
+def test_reconcile_refuses_a_survey_of_fractions(tmp_path, capsys):
+    from gtmms_casadi.cli import main
+
+    p = tmp_path / "frac.csv"
+    p.write_text(SURVEY.format(a=0.965, b=0.925, c=0.855), encoding="utf-8")
+    assert main(["reconcile", str(LKAB), str(p)]) == 2
+    assert "frac.csv: column 'product.magnetite'" in capsys.readouterr().err
+
+
 def test_survey_in_percent_and_a_single_low_sieve_pass():
     s = parse_survey(SURVEY.format(a=96.5, b=92.5, c=85.5), "pct.csv")
     assert s.stream("product.magnetite").passing_percent[0] == 96.5
@@ -274,3 +283,14 @@ def test_sweep_of_enough_scenarios_separates_the_keys():
     sens = {s.name: s for s in sensitivities(cols, spec, unit, "y")[0]}
     width = {k: s.swing_high - s.swing_low for k, s in sens.items()}
     assert width["a"] > width["b"] > abs(width["c"])
+
+
+def test_keys_with_the_same_scenarios_at_their_ends_are_not_separated():
+    from gtmms_casadi.sweep.analysis import sensitivities
+
+    cols, spec, unit = _sweep(20)
+    unit[:, 1] = unit[:, 0]          # b moves with a: no swing can tell them apart
+    sens = {s.name: s for s in sensitivities(cols, spec, unit, "y")[0]}
+    assert np.isnan(sens["a"].swing_low) and "same scenarios at its ends as b" in \
+        sens["a"].swing_note
+    assert np.isnan(sens["b"].swing_high) and np.isfinite(sens["c"].swing_high)
