@@ -149,3 +149,29 @@ def test_replay_with_a_wrong_unit_exits_2_naming_the_tag(tmp_path):
     assert r.returncode == 2, r.stderr
     assert "tags.measured.p80_mm.unit 'mm'" in r.stderr and "'um'" in r.stderr, r.stderr
     assert not (tmp_path / "o.csv").exists()
+
+
+@pytest.fixture
+def procs(tmp_path):
+    from test_online_support import Procs
+
+    ps = Procs(tmp_path)
+    yield ps
+    ps.stop_all()
+
+
+@pytest.mark.slow
+def test_live_online_with_a_wrong_unit_exits_2_naming_the_tag_and_writes_no_set_point(
+        tmp_path, procs):
+    from test_online_support import read_plant_node
+
+    cfg, sc = write_small(tmp_path)
+    tags = tmp_path / "T.toml"
+    tags.write_text(open(TAGS).read().replace('unit = "um"', 'unit = "mm"'))
+    plant, url = procs.plant(cfg, sc, "--speed", 3000, "--sync", "--enable")
+    feed0 = read_plant_node(url, "Plant.SP.FeedRate")
+    online = procs.online(cfg, sc, url, "--mode", "closed-loop", "--hours", 0.5, tags=tags)
+    assert online.wait_exit(300) == 2, online.text()
+    assert "tags.measured.p80_mm.unit 'mm'" in online.text() and "'um'" in online.text()
+    assert "Traceback" not in online.text()
+    assert read_plant_node(url, "Plant.SP.FeedRate") == feed0
