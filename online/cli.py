@@ -67,6 +67,24 @@ def _check_files(outputs, inputs, exact=()) -> None:
                 raise InputError(f"{option} {out.path}: the file name must end in {suffix}")
 
 
+def _check_historian(path: str, inputs) -> None:
+    """``--historian``: a file (appended to if it exists) in a folder that exists, not a
+    directory and not one of the command's inputs (InputError, exit 2, before connecting)."""
+    import os
+
+    p = Path(path)
+    where = f"--historian {path}"
+    if p.is_dir():
+        raise InputError(f"{where}: is a directory; give a file name inside it")
+    folder = p.parent if str(p.parent) else Path(".")
+    if not folder.is_dir():
+        raise InputError(f"{where}: the folder {folder} does not exist (create it first)")
+    for item in inputs:
+        if item and p.exists() and os.path.exists(item) and os.path.samefile(p, item):
+            raise InputError(f"{where}: is one of the command's inputs ({item}); "
+                             "write the historian to another file")
+
+
 def _positive(value, option):
     if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
         raise InputError(f"{option} must be a finite number > 0, got {value}")
@@ -175,6 +193,9 @@ def cmd_online(args) -> int:
     _positive(args.stall_s, "--stall-s")
     if args.historian is None:
         _err("gtmms online: no --historian: the samples are not recorded")
+    else:
+        _check_historian(args.historian, [args.config, args.tags, args.scenario,
+                                          args.cert, args.key, args.password_file])
     loop = _loop(args)
     tol = {n: t.frozen_tolerance for n, t in tags.measured.items()}
     if not (0 < args.hardness_band < 1):

@@ -101,3 +101,15 @@ def test_replay_grid_takes_rows_whose_time_was_rounded_and_counts_rows_not_used(
     samples, _ = grid_samples([0.0, late], {k: [1.0, 2.0] for k in cols}, tags, sample_h,
                               600.0, {})
     assert samples[1].measured["power_kw"].value == 1.0
+
+
+def test_online_refuses_a_historian_that_is_an_input_or_in_a_missing_folder(files):
+    tmp, cfg, _, _ = files
+    before = cfg.read_bytes()
+    for path, said in ((cfg, "is one of the command's inputs"), ("nodir/h.sqlite",
+                                                                 "does not exist"),
+                       (tmp, "is a directory")):
+        r = _run(tmp, "online", cfg, "--connect", "opc.tcp://127.0.0.1:9", "--tags", TAGS,
+                 "--historian", path)
+        assert r.returncode == 2 and "--historian" in r.stderr and said in r.stderr, r.stderr
+    assert cfg.read_bytes() == before
