@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import codecs
 import difflib
+import functools
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -51,10 +53,11 @@ class _Table:
     def _misspelt(self, name: str) -> str:
         """A hint for a missing required key: the table's keys not read yet that are close to
         it (difflib, as a sweep's unknown key is matched: :data:`NEAR_CUTOFF`), e.g. ``diameter``
-        for ``diameter_m``.  A key one substituted letter away is left out: in this schema
-        that is a sibling key rather than a typo (``xm_mm`` next to a missing ``xg_mm``)."""
-        others = [k for k in self.data if isinstance(k, str)
-                  and k not in self.used | self.asked and not _one_letter_apart(k, name)]
+        for ``diameter_m``.  A key that is a key name of the package's readers
+        (:func:`_key_names`: ``water_tph`` beside a missing ``rate_tph``, ``xm_mm`` beside
+        ``xg_mm``) is left out: a sibling key, not a typo."""
+        others = [k for k in self.data if isinstance(k, str) and k not in _key_names()
+                  and k not in self.used | self.asked]
         near = difflib.get_close_matches(name, others, n=3, cutoff=NEAR_CUTOFF)
         if not near:
             return ""
@@ -141,9 +144,20 @@ class _Table:
 NEAR_CUTOFF = 0.6
 
 
-def _one_letter_apart(a: str, b: str) -> bool:
-    """Same length, one character different (a substitution)."""
-    return len(a) == len(b) and sum(x != y for x, y in zip(a, b)) == 1
+#: A key name read by a table reader: ``t.number("diameter_m"``, ``ct.has("fine_mm"`` ...
+_READ_KEY = re.compile(r"\.(?:number|numbers|integer|string|boolean|table|raw|has|matrix)"
+                       r"\(\s*\"([A-Za-z_][A-Za-z0-9_]*)\"")
+
+
+@functools.cache
+def _key_names() -> frozenset[str]:
+    """Every key name the package's readers read by a literal name (their source scanned
+    once, on the first missing key: the error path only), so that a sibling key of the
+    schema is not offered as a misspelling."""
+    names = set()
+    for path in Path(__file__).parent.rglob("*.py"):
+        names.update(_READ_KEY.findall(path.read_text(encoding="utf-8")))
+    return frozenset(names)
 
 
 def _as_number(value, key, low, high, open_low, open_high, unit, why="") -> float:

@@ -227,10 +227,24 @@ def test_misspelt_optional_key_also_says_did_you_mean():
         parse_config(raw, str(LKAB))
 
 
-def test_missing_key_beside_a_sibling_key_gets_no_false_hint():
+@pytest.mark.parametrize("table, key", [("discharge", "xg_mm"),       # xm_mm beside it
+                                        ("feed", "rate_tph"),          # water_tph
+                                        ("sizes", "top_mm"),           # bottom_mm
+                                        ("discharge", "open_area_fraction")])
+def test_missing_key_beside_a_sibling_key_gets_no_false_hint(table, key):
     raw = _raw()
-    del raw["discharge"]["xg_mm"]          # xm_mm, one letter away, is a key of its own
-    with pytest.raises(ConfigError, match=r"^discharge\.xg_mm: missing value$"):
+    del raw[table][key]
+    if table == "discharge":
+        raw["discharge"]["pebble_port_fraction"] = 0.0   # a sibling close to open_area_...
+    with pytest.raises(ConfigError, match=rf"^{table}\.{key}: missing value$"):
+        parse_config(raw, str(LKAB))
+
+
+def test_a_substituted_letter_is_still_a_misspelling():
+    raw = _raw()
+    raw["mill"]["diametar_m"] = raw["mill"].pop("diameter_m")
+    with pytest.raises(ConfigError, match=r"\[mill\] has 'diametar_m': did you mean "
+                                          r"'diameter_m'"):
         parse_config(raw, str(LKAB))
 
 
