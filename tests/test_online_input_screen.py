@@ -8,7 +8,6 @@ from __future__ import annotations
 import subprocess
 import time
 
-import numpy as np
 import pytest
 
 from gtmms_casadi.config import parse_config
