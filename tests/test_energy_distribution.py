@@ -40,7 +40,7 @@ def test_csv_round_trip_and_errors(tmp_path):
     with pytest.raises(InputError, match="header"):
         DEMEnergyTable.from_csv(p)
     p.write_text("size_mm,specific_energy_kwh_t\n64,abc\n8,0.6\n")
-    with pytest.raises(InputError, match="row 2"):
+    with pytest.raises(InputError, match="line 2"):
         DEMEnergyTable.from_csv(p)
     with pytest.raises(InputError, match="not found"):
         DEMEnergyTable.from_csv(tmp_path / "missing.csv")

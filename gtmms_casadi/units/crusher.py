@@ -74,7 +74,7 @@ import numpy as np
 
 from .. import validation as check
 from ..backend import fmax, fmin, is_casadi, smooth_max, smooth_min
-from ..config_reader import check_cut_size
+from ..config_reader import check_cut_size, plausible
 from ..errors import InputError
 from ..sizes import SizeClasses
 from .stream import Stream
@@ -246,9 +246,13 @@ def parse_parameters(t, sizes) -> dict:
     from ..errors import ConfigError
 
     out = {
-        "k1_mm": t.number("k1_mm", low=0.0, open_low=True, unit="mm"),
-        "k2_mm": t.number("k2_mm", low=0.0, open_low=True, unit="mm"),
-        "k3": t.number("k3", DEFAULT_K3, low=0.0, open_low=True),
+        "k1_mm": t.number("k1_mm", low=0.0, open_low=True, unit="mm",
+                           **plausible("breakage.mu_mm")),
+        "k2_mm": t.number("k2_mm", low=0.0, open_low=True, unit="mm",
+                           **plausible("breakage.mu_mm")),
+        "k3": t.number("k3", DEFAULT_K3, low=0.0, open_low=True, high=100.0,
+                       why="plausibility bound: the classification curve's shape exponent "
+                           "is of order 1 (Whiten's 2.3)"),
         "breakage": t.string("breakage", "broadbent_callcott", choices={"broadbent_callcott"}),
         "smoothing": t.number("smoothing", 0.0, low=0.0),
     }
