@@ -208,7 +208,8 @@ PLAUSIBILITY_BOUNDS = {
     "breakage.big_lambda": (100.0, "Austin's Lambda is of order 1-10"),
     "breakage.rates_per_h": (1e5, ("a breakage rate above 1e5 1/h breaks a class in a "
                                   "fraction of a second")),
-    "energy.scale": (100.0, "a calibration multiplier of order 1 of the DEM energies"),
+    "energy.scale": (1e4, ("a multiplier of the DEM energies: fits give order 1, and at "
+                           "1e4 no ore breaks")),
     "energy.fine_tail_turning_mm": (1000.0, "1 m, coarser than any mill feed"),
     "energy.fine_tail_exponent": (10.0, "a shape exponent of order 1"),
     "energy.fine_tail_width": (10.0, "a width in ln size of order 1"),

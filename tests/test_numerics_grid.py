@@ -214,8 +214,12 @@ def test_lkab_cold_start_converges_over_the_envelope(classes):
 # --- grid limits ------------------------------------------------------------------------
 
 def test_grid_too_coarse_for_the_feed_names_sizes():
+    # a ratio series no coarser than sizes.ratio's plausibility bound (10) always puts 2
+    # classes in the feed's range, so the grid is given by its sieves
+    cfg = small_mill()
+    cfg["sizes"] = {"sieves_mm": [64.0, 1.0, 0.01]}
     with pytest.raises(ConfigError, match=r"^sizes: 1 size class\(es\) between 64 and 0.25 mm"):
-        parse_config(small_mill(sizes__ratio=20.0))
+        parse_config(cfg)
 
 
 def test_grid_with_too_many_classes_names_sizes():
