@@ -1,7 +1,7 @@
 """Speed of the simulator: the 6 h start-up from empty, and against scipy at matched accuracy.
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_simulate.py [CONFIG ...] [--reps N]
-        [--no-jit] [--no-scipy]
+        [--no-jit] [--no-scipy] [--accuracy TARGET]
 
 Default configs: examples/lkab_ka2_fitted.toml (one mill) and examples/sabc_circuit.toml
 (SAG mill, pebble crusher, ball mill, sumps, cyclones).  Prints, per configuration:
@@ -59,8 +59,16 @@ from gtmms_casadi.steady_state import SteadyStateSolver  # noqa: E402
 
 CONFIGS = ["examples/lkab_ka2_fitted.toml", "examples/sabc_circuit.toml"]
 ACCURACY_TARGET = 1e-8
-#: quarter decades from 10x the target down: 1e-7, 5.6e-8, 3.2e-8, 1.8e-8, 1e-8, ...
-LADDER = [float(f"{10 ** (-k / 4):.2g}") for k in range(28, 45)]
+
+
+def ladder(target: float) -> list[float]:
+    """Quarter decades from 10x the target down to 1e-3 of it: for 1e-8, 1e-7, 5.6e-8,
+    3.2e-8, 1.8e-8, 1e-8, ..., 1e-11."""
+    k0 = round(-4 * np.log10(target)) - 4
+    return [float(f"{10 ** (-k / 4):.2g}") for k in range(k0, k0 + 17)]
+
+
+LADDER = ladder(ACCURACY_TARGET)
 REFERENCE_TOL = {"abstol": 1e-12, "reltol": 1e-12}
 HOURS, POINTS = 6.0, 121
 
@@ -325,6 +333,12 @@ def bench(path: str, reps: int, jit: bool, scipy: bool):
         bench_scipy(model, sim, reps, jit)
 
 
+def set_accuracy(target: float) -> None:
+    """The accuracy target of the comparison with scipy, and its tolerance ladder."""
+    global ACCURACY_TARGET, LADDER
+    ACCURACY_TARGET, LADDER = target, ladder(target)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("configs", nargs="*", default=CONFIGS)
@@ -332,7 +346,13 @@ def main(argv=None):
     ap.add_argument("--no-jit", action="store_true", help="skip the gcc measurement")
     ap.add_argument("--no-scipy", action="store_true",
                     help="only the start-up, no comparison with scipy")
+    ap.add_argument("--accuracy", type=float, default=ACCURACY_TARGET,
+                    help=f"the matched accuracy of the scipy comparison (default "
+                         f"{ACCURACY_TARGET:g}: error relative to the largest final state)")
     args = ap.parse_args(argv)
+    if not 1e-10 <= args.accuracy <= 1e-2:
+        ap.error(f"--accuracy {args.accuracy:g}: between 1e-10 and 1e-2")
+    set_accuracy(args.accuracy)
     print(f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}, casadi "
           f"{ca.__version__}, accuracy target {ACCURACY_TARGET:g}, repetitions {args.reps}, "
           f"load average {os.getloadavg()[0]:.1f}")
