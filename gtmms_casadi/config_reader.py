@@ -189,64 +189,97 @@ def _as_number(value, key, low, high, open_low, open_high, unit, why="") -> floa
 #: numpy overflow warnings further on).  docs/config.md lists them.
 _WIDEST_MILL = "the largest tumbling mills are about 13 m across"
 _LONGEST_MILL = "mill bodies are at most a few diameters long"
+_COARSE_1M = (1000.0, "1 m, coarser than any mill feed")
+_COARSE_5M = (5000.0, "5 m, coarser than any mill feed")
+_PORT_1M = (1000.0, "1 m, wider than any grate or pebble port")
+_LINE_FLOW = (1e5, "beyond any grinding line (thousands of t/h)")
+_CHARGE = (1e5, "1e5 t, beyond the charge of any mill")
+_WIDTH_LN = (10.0, "a width in ln size of order 1")
+_BREAKAGE_RATE = (1e5, "a breakage rate above 1e5 1/h breaks a class in a fraction of a second")
+_STIFFEST = (2000.0, "stiffer than diamond (about 1000 GPa)")
+_MEDIA_DENSITY = (25.0, "denser than any metal used for media (steel 7.8 t/m3)")
+_ENERGY = (1e4, "far above any specific breakage energy")
+_FACTOR = (100.0, "a calibration factor of order 1")
+_A_WEEK = (1e4, "1e4 min is a week")
 PLAUSIBILITY_BOUNDS = {
     "mill.diameter_m": (20.0, _WIDEST_MILL),
     "mill.length_m": (30.0, _LONGEST_MILL),
     "mill.installed_power_kw": (1e5, "beyond any mill motor (a few tens of MW at most)"),
-    "mill.ball_density_t_m3": (25.0, "denser than any metal used for media (steel 7.8 t/m3)"),
-    "mill.ball_stiffness_gpa": (2000.0, "stiffer than diamond (about 1000 GPa)"),
+    "mill.ball_density_t_m3": _MEDIA_DENSITY,
+    "mill.ball_stiffness_gpa": _STIFFEST,
     "power.cone_length_m": (20.0, _LONGEST_MILL),
     "power.trunnion_diameter_m": (20.0, _WIDEST_MILL),
     "power.k": (10.0, "Morrell's k (heat losses and the like) is 1.26"),
     "power.austin_k": (100.0, "Austin's fitted K is 10.6"),
     "power.austin_a": (100.0, "Austin's fitted A is 1.03"),
     "breakage.efficiency": (100.0, "a calibration factor of order 1 (the examples fit 0.3-1.5)"),
-    "breakage.a_per_h": (1e5, ("a breakage rate above 1e5 1/h breaks a class in a "
-                                  "fraction of a second")),
+    "breakage.a_per_h": _BREAKAGE_RATE,
     "breakage.alpha": (10.0, "Austin's exponent is of order 1"),
-    "breakage.mu_mm": (1000.0, "1 m, coarser than any mill feed"),
+    "breakage.mu_mm": _COARSE_1M,
     "breakage.big_lambda": (100.0, "Austin's Lambda is of order 1-10"),
-    "breakage.rates_per_h": (1e5, ("a breakage rate above 1e5 1/h breaks a class in a "
-                                  "fraction of a second")),
+    "breakage.rates_per_h": _BREAKAGE_RATE,
     "energy.scale": (1e4, ("a multiplier of the DEM energies: fits give order 1, and at "
                            "1e4 no ore breaks")),
-    "energy.fine_tail_turning_mm": (1000.0, "1 m, coarser than any mill feed"),
+    "energy.fine_tail_turning_mm": _COARSE_1M,
     "energy.fine_tail_exponent": (10.0, "a shape exponent of order 1"),
-    "energy.fine_tail_width": (10.0, "a width in ln size of order 1"),
+    "energy.fine_tail_width": _WIDTH_LN,
     "transport.rate_per_h": (1e4, "above 1e4 1/h the mill body empties in under a second"),
-    "transport.reference_holdup_t": (1e5, "1e5 t, beyond the charge of any mill"),
+    "transport.reference_holdup_t": _CHARGE,
     "transport.exponent": (10.0, "a hold-up exponent of order 1"),
-    "transport.width_ln": (10.0, "a width in ln size of order 1"),
-    "transport.*.transition_mm": (1000.0, "1 m, coarser than any mill feed"),
-    "transport.*.fine_mm": (1000.0, "1 m, coarser than any mill feed"),
-    "discharge.xg_mm": (1000.0, "1 m, wider than any grate or pebble port"),
-    "discharge.xm_mm": (1000.0, "1 m, wider than any grate or pebble port"),
-    "discharge.xp_mm": (1000.0, "1 m, wider than any grate or pebble port"),
+    "transport.width_ln": _WIDTH_LN,
+    "transport.*.transition_mm": _COARSE_1M,
+    "transport.*.fine_mm": _COARSE_1M,
+    "discharge.xg_mm": _PORT_1M,
+    "discharge.xm_mm": _PORT_1M,
+    "discharge.xp_mm": _PORT_1M,
     "discharge.flow_scale": (100.0, "a calibration multiplier of order 1"),
-    "discharge.width_ln": (10.0, "a width in ln size of order 1"),
+    "discharge.width_ln": _WIDTH_LN,
     "discharge.rates_per_h": (1e5, ("a discharge rate above 1e5 1/h empties a class in a "
                                    "fraction of a second")),
     "discharge.water_rate_per_h": (1e5, ("a discharge rate above 1e5 1/h empties the water in "
                                         "a fraction of a second")),
-    "feed.rate_tph": (1e5, "beyond any grinding line (thousands of t/h)"),
-    "feed.water_tph": (1e5, "beyond any grinding line (thousands of t/h)"),
+    "feed.rate_tph": _LINE_FLOW,
+    "feed.water_tph": _LINE_FLOW,
     "components.*.density_t_m3": (25.0, "denser than any mineral (gold 19.3 t/m3)"),
-    "components.*.stiffness_gpa": (2000.0, "stiffer than diamond (about 1000 GPa)"),
-    "components.*.feed_sizes_mm": (5000.0, "5 m, coarser than any mill feed"),
-    "appearance.*.x_top_mm": (5000.0, "5 m, coarser than any mill feed"),
-    "appearance.*.e_top_kwh_t": (1e4, "far above any specific breakage energy"),
-    "appearance.*.fit_bottom_mm": (5000.0, "5 m, coarser than any mill feed"),
+    "components.*.stiffness_gpa": _STIFFEST,
+    "components.*.feed_sizes_mm": _COARSE_5M,
+    "appearance.*.x_top_mm": _COARSE_5M,
+    "appearance.*.e_top_kwh_t": _ENERGY,
+    "appearance.*.fit_bottom_mm": _COARSE_5M,
     "appearance.*.b": (100.0, "the JK parameter b is of order 0.1-10 t/kWh"),
-    "appearance.*.reference_size_mm": (5000.0, "5 m, coarser than any mill feed"),
-    "appearance.*.threshold_kwh_t": (1e4, "far above any specific breakage energy"),
-    "sizes.top_mm": (5000.0, "5 m, coarser than any mill feed"),
-    "sizes.bottom_mm": (5000.0, "5 m, coarser than any mill feed"),
-    "sizes.sieves_mm": (5000.0, "5 m, coarser than any mill feed"),
+    "appearance.*.reference_size_mm": _COARSE_5M,
+    "appearance.*.threshold_kwh_t": _ENERGY,
+    "sizes.top_mm": _COARSE_5M,
+    "sizes.bottom_mm": _COARSE_5M,
+    "sizes.sieves_mm": _COARSE_5M,
     "sizes.ratio": (10.0, "a sieve ratio of order sqrt(2)"),
-    "initial.holdup_t": (1e5, "1e5 t, beyond the charge of any mill"),
-    "initial.water_t": (1e5, "1e5 t, beyond the charge of any mill"),
-    "limits.feed_min_tph": (1e5, "beyond any grinding line (thousands of t/h)"),
-    "limits.feed_max_tph": (1e5, "beyond any grinding line (thousands of t/h)"),
+    "initial.holdup_t": _CHARGE,
+    "initial.water_t": _CHARGE,
+    "limits.feed_min_tph": _LINE_FLOW,
+    "limits.feed_max_tph": _LINE_FLOW,
+    # the flowsheet's units (gtmms_casadi/units/), by key name (``*`` the unit's name)
+    "flowsheet.units.*.diameter_m": (20.0, _WIDEST_MILL),
+    "flowsheet.units.*.length_m": (30.0, _LONGEST_MILL),
+    "flowsheet.units.*.installed_power_kw": (1e5, "beyond any mill motor (a few tens of MW "
+                                                  "at most)"),
+    "flowsheet.units.*.ball_density_t_m3": _MEDIA_DENSITY,
+    "flowsheet.units.*.rd_per_h": _BREAKAGE_RATE,
+    "flowsheet.units.*.rd_sizes_mm": _COARSE_1M,
+    "flowsheet.units.*.residence_min": _A_WEEK,
+    "flowsheet.units.*.k1_mm": _COARSE_1M,
+    "flowsheet.units.*.k2_mm": _COARSE_1M,
+    "flowsheet.units.*.k3": (100.0, "the classification curve's shape exponent is of order 1 "
+                                    "(the default 2.3)"),
+    "flowsheet.units.*.cyclone_mm": (5000.0, "5 m, beyond the largest hydrocyclones (about "
+                                             "1.4 m across)"),
+    "flowsheet.units.*.liquid_density_t_m3": (25.0, "denser than any mineral"),
+    "flowsheet.units.*.viscosity_cp": (1e4, "1e4 cP is a paste, not a cyclone feed"),
+    "flowsheet.units.*.factor": _FACTOR,
+    "flowsheet.units.*.d50c_mm": _COARSE_1M,
+    "flowsheet.units.*.alpha": (100.0, "the sharpness of a screen's curve is of order 1-10"),
+    "flowsheet.units.*.beta": (100.0, "a fish-hook parameter of order 1"),
+    "flowsheet.units.*.area_m2": (1e4, "1e4 m2, a hectare of sump"),
+    "flowsheet.units.*.water_addition_tph": _LINE_FLOW,
 }
 
 
@@ -256,6 +289,11 @@ def plausible(key: str) -> dict:
     component)."""
     high, why = PLAUSIBILITY_BOUNDS[key]
     return {"high": high, "why": f"plausibility bound: {why}"}
+
+
+def unit_bound(name: str) -> dict:
+    """:func:`plausible` of a flowsheet unit's key ``name`` (``flowsheet.units.*.NAME``)."""
+    return plausible(f"flowsheet.units.*.{name}")
 
 
 #: Most size classes a configuration may have: the breakage matrices grow as n^2 per

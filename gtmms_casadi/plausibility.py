@@ -54,6 +54,19 @@ SPECIFIC_ENERGY_KWH_T = {"AG/SAG": (3.0, 20.0), "ball": (3.0, 25.0)}
 VOID_FILL_MAX = 1.0
 
 
+def packed_charge_t(config) -> tuple[float, float]:
+    """(t, t/m3) the most solids the mill can hold, and the density it is reckoned at: the
+    mill's volume (``mill.volume_m3`` = pi D^2 L / 4) filled with a packed bed of its
+    densest solid (the components' ``density_t_m3``, or the balls' when
+    ``mill.ball_filling`` > 0) at the bed porosity ``mill.porosity``.  No charge weighs
+    more, whatever its filling: the bound of a hold-up reading or set-point."""
+    m = config.mill
+    rho = max(c.density_t_m3 for c in config.components.values())
+    if m.ball_filling > 0:
+        rho = max(rho, m.ball_density_t_m3)
+    return m.volume_m3 * (1.0 - m.porosity) * rho, rho
+
+
 def mill_type_of(ball_filling: float) -> str:
     """"AG/SAG" or "ball" from a ball filling (fraction of the mill volume)."""
     return "ball" if ball_filling > BALL_MILL_BALL_FILLING else "AG/SAG"

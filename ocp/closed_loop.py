@@ -63,6 +63,7 @@ from tqdm import tqdm
 from gtmms_casadi.errors import ConfigError, InputError, SolverError
 from gtmms_casadi.interrupt import interruptible
 from gtmms_casadi.mill import MillModel
+from gtmms_casadi.plausibility import packed_charge_t
 from gtmms_casadi.simulation import Simulator
 from gtmms_casadi.steady_state import SteadyStateSolver
 
@@ -744,8 +745,6 @@ class ClosedLoop:
         if r is not None:
             log.solve_t.append(r.solve_s)
         if not out.applied:
-            log.failures.append({"t_h": t, "status": out.status,
-                                 "message": f"{out.message} (move held)"})
             if sc.mode == "availability":
                 planned = max(planned, lower)
             return (feed, planned, speed, water), False, f"MPC {out.status}, move held"
@@ -809,10 +808,14 @@ class _RunLog:
     estimator: StepOutcome | None = None     # this sample's estimator outcome
 
     def record(self, t: float, out: StepOutcome):
-        """The sample's controller step (and the estimator's step before it)."""
+        """The sample's controller step (and the estimator's step before it); a step not
+        applied is a held move, also listed in ``failures``."""
         rec = {"t_h": float(t), **out.as_dict(), "held": not out.applied}
         rec["estimator"] = self.estimator.as_dict() if self.estimator is not None else None
         self.steps.append(rec)
+        if not out.applied:
+            self.failures.append({"t_h": t, "status": out.status,
+                                  "message": f"{out.message} (move held)"})
 
 
 def step_counts(steps: list) -> dict:
@@ -872,20 +875,21 @@ def _check_setpoint(sc: Scenario, cfg, max_power_kw: float) -> None:
     """A tracking objective's set-point within what the mill can show and the scenario
     allows (a ``ConfigError`` naming ``scenario.setpoint``, exit 2): power in (0, the power
     limit] (kW; the scenario's max_power_kw, else the installed power), P80 in (0,
-    p80_max_mm] (mm), load in (0, the mill's volume full of its densest ore] (t: no charge
-    weighs more, whatever its filling).  A set-point ~1000x its bound is said to look like
+    p80_max_mm] (mm), load in (0, the packed charge of
+    :func:`gtmms_casadi.plausibility.packed_charge_t`] (t: no charge weighs more, whatever
+    its filling).  A set-point ~1000x its bound is said to look like
     W, um or kg given for kW, mm or t."""
     objective = canonical_objective(sc.objective)
     if sc.setpoint is None or objective not in ("power", "p80", "load"):
         return
-    densest = max(c.density_t_m3 for c in cfg.components.values())
+    charge_t, densest = packed_charge_t(cfg)
     bound, unit, what = {
         "power": (max_power_kw, "kW", "the power limit (the scenario's max_power_kw, else "
                                       "the installed power)"),
         "p80": (sc.p80_max_mm, "mm", "the P80 limit p80_max_mm"),
-        "load": (cfg.mill.volume_m3 * densest, "t", f"the weight of the mill's "
-                                                    f"{cfg.mill.volume_m3:.4g} m3 full of "
-                                                    f"its densest ore ({densest:g} t/m3)"),
+        "load": (charge_t, "t", f"the weight of the mill's {cfg.mill.volume_m3:.4g} m3 full "
+                                f"of its densest ore or media packed at porosity "
+                                f"{cfg.mill.porosity:g} ({densest:g} t/m3)"),
     }[objective]
     value = float(sc.setpoint)
     if 0.0 < value <= bound:

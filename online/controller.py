@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gtmms_casadi.errors import InputError, SolverError
+from gtmms_casadi.plausibility import packed_charge_t
 
 MEASURED = ("power_kw", "weight_t", "p80_mm")      # the EKF's measurement order
 UNIT_OF = {"power_kw": "kW", "weight_t": "t", "p80_mm": "mm"}
@@ -74,10 +75,7 @@ def physical_bounds(config, max_power_kw: float | None = None) -> dict:
     """
     m = config.mill
     power_hi = MOTOR_OVERLOAD * max(m.installed_power_kw, max_power_kw or 0.0)
-    rho = max(c.density_t_m3 for c in config.components.values())
-    if m.ball_filling > 0:
-        rho = max(rho, m.ball_density_t_m3)
-    weight_hi = m.volume_m3 * (1.0 - m.porosity) * rho
+    weight_hi, rho = packed_charge_t(config)
     sieves = np.asarray(config.sieves_mm, float)
     return {
         "power_kw": (0.0, power_hi, f"{MOTOR_OVERLOAD:g} x the installed power"),
@@ -423,8 +421,6 @@ class OnlineController:
 
             msg = getattr(exc, "message", None) or str(exc)
             self.log.record(s.t_h, StepOutcome("solver_failed", 0, 0.0, False, msg))
-            self.log.failures.append({"t_h": s.t_h, "status": "solver_failed",
-                                      "message": f"{msg} (move held)"})
             return dict(zip(("feed_rate", "share", "speed", "water"), map(float, applied))), \
                 f"MPC solver_failed: {msg}", True
         held = bool(self.log.steps and self.log.steps[-1]["held"])

@@ -67,7 +67,7 @@ import numpy as np
 
 from ..backend import exp, log
 from ..breakage_rate import segment_balance
-from ..config_reader import plausible
+from ..config_reader import unit_bound
 from ..errors import ConfigError
 from .stream import Stream
 
@@ -169,30 +169,27 @@ def parse_parameters(t, sizes) -> dict:
     (kW, > 0).  ``power_model`` holds Morrell's net power model of the dimensions."""
     out = {
         "diameter_m": t.number("diameter_m", low=0.0, open_low=True, unit="m",
-                                **plausible("mill.diameter_m")),
+                                **unit_bound("diameter_m")),
         "length_m": t.number("length_m", low=0.0, open_low=True, unit="m",
-                              **plausible("mill.length_m")),
+                              **unit_bound("length_m")),
         "residence_h": t.number("residence_min", low=0.0, open_low=True, unit="min",
-                                high=1e4, why="plausibility bound: 1e4 min is a week in "
-                                              "the mill") / 60.0,
+                                **unit_bound("residence_min")) / 60.0,
         "rd_sizes_mm": t.numbers("rd_sizes_mm", low=0.0, open_low=True, unit="mm",
-                                 high=1000.0, why="plausibility bound: 1 m, coarser than "
-                                                  "any mill feed"),
+                                 **unit_bound("rd_sizes_mm")),
         "ball_filling": t.number("ball_filling", 0.35, low=0.0, high=0.5, open_low=True),
         "speed_fraction": t.number("speed_fraction", 0.75, low=SPEED_RANGE[0],
                                    high=SPEED_RANGE[1], open_low=True, open_high=True),
         "ball_density_t_m3": t.number("ball_density_t_m3", 7.8, low=1.0, unit="t/m3",
-                                      high=25.0, why="plausibility bound: denser than any "
-                                                     "metal used for media (steel 7.8 t/m3)"),
+                                      **unit_bound("ball_density_t_m3")),
         "installed_power_kw": t.number("installed_power_kw", low=0.0, open_low=True,
-                                       unit="kW", **plausible("mill.installed_power_kw")),
+                                       unit="kW", **unit_bound("installed_power_kw")),
     }
     knots = out["rd_sizes_mm"]
     if knots.size < 1 or np.unique(knots).size != knots.size:
         raise ConfigError(t.key("rd_sizes_mm"), f"needs at least one knot size, all distinct "
                                                 f"(mm), got {knots.tolist()}")
     out["rd_per_h"] = t.numbers("rd_per_h", low=0.0, open_low=True, unit="1/h",
-                                length=knots.size, **plausible("breakage.rates_per_h"))
+                                length=knots.size, **unit_bound("rd_per_h"))
     out["power_model"] = _power_model(out)
     return out
 

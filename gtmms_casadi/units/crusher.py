@@ -74,7 +74,7 @@ import numpy as np
 
 from .. import validation as check
 from ..backend import fmax, fmin, is_casadi, smooth_max, smooth_min
-from ..config_reader import check_cut_size, plausible
+from ..config_reader import check_cut_size, unit_bound
 from ..errors import InputError
 from ..sizes import SizeClasses
 from .stream import Stream
@@ -247,12 +247,10 @@ def parse_parameters(t, sizes) -> dict:
 
     out = {
         "k1_mm": t.number("k1_mm", low=0.0, open_low=True, unit="mm",
-                           **plausible("breakage.mu_mm")),
+                           **unit_bound("k1_mm")),
         "k2_mm": t.number("k2_mm", low=0.0, open_low=True, unit="mm",
-                           **plausible("breakage.mu_mm")),
-        "k3": t.number("k3", DEFAULT_K3, low=0.0, open_low=True, high=100.0,
-                       why="plausibility bound: the classification curve's shape exponent "
-                           "is of order 1 (Whiten's 2.3)"),
+                           **unit_bound("k2_mm")),
+        "k3": t.number("k3", DEFAULT_K3, low=0.0, open_low=True, **unit_bound("k3")),
         "breakage": t.string("breakage", "broadbent_callcott", choices={"broadbent_callcott"}),
         "smoothing": t.number("smoothing", 0.0, low=0.0),
     }

@@ -90,6 +90,7 @@ import numpy as np
 
 from .. import validation as check
 from ..backend import exp, is_casadi
+from ..config_reader import unit_bound
 from ..errors import InputError
 from .stream import Stream
 
@@ -285,9 +286,7 @@ def parse_parameters(t, sizes) -> dict:
     """
     from ..errors import ConfigError
 
-    out = {k: t.number(k, low=0.0, open_low=True, unit="mm", high=5000.0,
-                       why="plausibility bound: 5 m, beyond the largest hydrocyclones "
-                           "(about 1.4 m across)")
+    out = {k: t.number(k, low=0.0, open_low=True, unit="mm", **unit_bound("cyclone_mm"))
            for k in GEOMETRY_KEYS}
     for k in ("inlet_mm", "vortex_finder_mm", "apex_mm"):
         if out[k] >= out["diameter_mm"]:
@@ -295,12 +294,9 @@ def parse_parameters(t, sizes) -> dict:
                                         f"mm), got {out[k]:g}")
     out["n_cyclones"] = t.integer("n_cyclones", 1, low=1)
     out["liquid_density_t_m3"] = t.number("liquid_density_t_m3", 1.0, low=0.0, open_low=True,
-                                          unit="t/m3", high=25.0,
-                                          why="plausibility bound: denser than any mineral")
+                                          unit="t/m3", **unit_bound("liquid_density_t_m3"))
     out["viscosity_cp"] = t.number("viscosity_cp", 1.0, low=0.0, open_low=True, unit="cP",
-                                   high=1e4, why="plausibility bound: 1e4 cP is a paste, "
-                                                 "not a cyclone feed")
+                                   **unit_bound("viscosity_cp"))
     for k in ("d50_factor", "pressure_factor", "split_factor", "sharpness_factor"):
-        out[k] = t.number(k, 1.0, low=0.0, open_low=True, high=100.0,
-                          why="plausibility bound: a calibration factor of order 1")
+        out[k] = t.number(k, 1.0, low=0.0, open_low=True, **unit_bound("factor"))
     return out

@@ -12,7 +12,7 @@ from __future__ import annotations
 from typing import Sequence
 
 from .. import validation as check
-from ..config_reader import plausible
+from ..config_reader import unit_bound
 from ..errors import InputError
 from .stream import Stream, check_compatible
 
@@ -41,4 +41,4 @@ def mixer(inlets: Sequence[Stream], water_addition_tph=0.0,
 def parse_parameters(t, sizes) -> dict:
     """``[flowsheet.units.<name>]`` of a ``mixer``: ``water_addition_tph`` (t/h, default 0)."""
     return {"water_addition_tph": t.number("water_addition_tph", 0.0, low=0.0, unit="t/h",
-                                              **plausible("feed.water_tph"))}
+                                              **unit_bound("water_addition_tph"))}

@@ -47,7 +47,7 @@ from __future__ import annotations
 
 from .. import validation as check
 from ..backend import exp, expm1, is_casadi
-from ..config_reader import check_cut_size, plausible
+from ..config_reader import check_cut_size, unit_bound
 from ..errors import InputError
 from .stream import Stream, split_by_partition
 
@@ -232,14 +232,11 @@ def parse_parameters(t, sizes) -> dict:
     """
     out = {
         "d50c_mm": t.number("d50c_mm", low=0.0, open_low=True, unit="mm",
-                             **plausible("breakage.mu_mm")),
-        "alpha": t.number("alpha", low=0.0, open_low=True, high=100.0,
-                          why="plausibility bound: the sharpness of a screen's curve is of "
-                              "order 1-10"),
+                             **unit_bound("d50c_mm")),
+        "alpha": t.number("alpha", low=0.0, open_low=True, **unit_bound("alpha")),
         "water_to_oversize": t.number("water_to_oversize", 0.0, low=0.0, high=1.0),
         "fines_bypass": t.number("fines_bypass", 0.0, low=0.0, high=1.0),
-        "beta": t.number("beta", 0.0, low=0.0, high=100.0,
-                         why="plausibility bound: a fish-hook parameter of order 1"),
+        "beta": t.number("beta", 0.0, low=0.0, **unit_bound("beta")),
     }
     check_cut_size(out["d50c_mm"], sizes, t.key("d50c_mm"), t.path)
     return out

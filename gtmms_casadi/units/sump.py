@@ -24,7 +24,7 @@ Units: mass t, flow t/h, tau in minutes in the config (hours inside), level m.
 from __future__ import annotations
 
 from .. import validation as check
-from ..config_reader import plausible
+from ..config_reader import unit_bound
 from .stream import Stream
 
 KIND = "sump"
@@ -61,12 +61,11 @@ def parse_parameters(t, sizes) -> dict:
     ``water_addition_tph`` (dilution water, t/h, default 0)."""
     out = {
         "residence_h": t.number("residence_min", low=0.0, open_low=True, unit="min",
-                                high=1e4, why="plausibility bound: 1e4 min is a week in "
-                                              "the sump") / 60.0,
-        "area_m2": t.number("area_m2", 10.0, low=0.0, open_low=True, unit="m2", high=1e4,
-                            why="plausibility bound: 1e4 m2, a hectare of sump"),
+                                **unit_bound("residence_min")) / 60.0,
+        "area_m2": t.number("area_m2", 10.0, low=0.0, open_low=True, unit="m2",
+                            **unit_bound("area_m2")),
         "water_addition_tph": t.number("water_addition_tph", 0.0, low=0.0, unit="t/h",
-                                       **plausible("feed.water_tph")),
+                                       **unit_bound("water_addition_tph")),
     }
     check.positive(out["residence_h"], "residence_min", "min")
     return out
