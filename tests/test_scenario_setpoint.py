@@ -4,6 +4,7 @@ that tracks none is refused rather than ignored."""
 
 import pytest
 from reference_configs import small_mill
+from test_control_accounting import files  # noqa: F401  (the small mill's mpc files)
 
 from gtmms_casadi.config import parse_config
 from gtmms_casadi.errors import ConfigError
@@ -46,31 +47,16 @@ def test_setpoint_at_the_power_limit_is_accepted(plant):
 
 
 # ------------------------------------------------------- the mpc command's estimator options
-@pytest.fixture
-def mpc_files(tmp_path):
-    import json
-
-    from test_control_accounting import SCENARIO
-
-    from estimation.toml_writer import dump_toml
-
-    config = tmp_path / "small.toml"
-    config.write_text(dump_toml(small_mill()))
-    scenario = tmp_path / "scenario.json"
-    scenario.write_text(json.dumps({**SCENARIO, "hours": 0.25}))
-    return config, scenario, tmp_path / "mpc.json"
-
-
 @pytest.mark.parametrize("extra, words", [
     (["--mhe-horizon", "3"], "--mhe-horizon 3: the MHE's window; the estimator is 'ekf'"),
     (["--controller-model", "coarse:2:100"], "100 segments is finer than the plant's"),
     (["--controller-model", "coarse:1.05:1"], "more than the plant's"),
 ])
-def test_mpc_refuses_options_it_would_ignore_or_a_finer_controller_model(mpc_files, capsys,
-                                                                         extra, words):
+def test_mpc_refuses_options_it_would_ignore_or_a_finer_controller_model(files, capsys, extra,
+                                                                         words):
     from gtmms_casadi.cli import main
 
-    config, scenario, out = mpc_files
+    config, scenario, out = files
     rc = main(["mpc", str(config), "--scenario", str(scenario), "--json", str(out), *extra])
     assert rc == 2
     assert words in capsys.readouterr().err
